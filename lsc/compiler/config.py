@@ -1,0 +1,53 @@
+"""Compile options: one frozen record of every flag, validated before any work starts."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from lsc.errors import LscInputError
+
+CALIB_METHODS = ("avis", "random", "coverage")
+
+
+@dataclass(frozen=True)
+class CompileOptions:
+    model: Path
+    out_dir: Path | None = None
+    target: str = "dpuczdx8g-isa1-b4096"
+    input_shapes: dict[str, tuple[int, ...]] = field(default_factory=dict)
+    calib: Path | None = None
+    calib_method: str | None = None  # None: the documented default
+    calib_pool: int | None = None
+    calib_size: int | None = None
+    seed: int = 0
+    bias_correction: bool = True
+    equalization: str = "auto"  # auto | on | off
+    preprocess: str = "letterbox"
+    passes: tuple[str, ...] | None = None
+    skip_passes: tuple[str, ...] = ()
+    legalize: bool = True
+    silu_compensation: bool = True
+    dump_after: Path | None = None
+    fidelity_samples: int = 4
+    emit_xmodel: bool = True
+    debug: bool = False
+
+    def resolved_out_dir(self) -> Path:
+        if self.out_dir is not None:
+            return Path(self.out_dir)
+        return self.model.with_name(self.model.stem + ".lsc")
+
+    def validate(self) -> None:
+        if self.calib_method is not None and self.calib_method not in CALIB_METHODS:
+            raise LscInputError(f"--calib-method {self.calib_method!r}: choose one of "
+                                f"{', '.join(CALIB_METHODS)}")
+        for flag, value in (("--calib-pool", self.calib_pool), ("--calib-size", self.calib_size)):
+            if value is not None and value <= 0:
+                raise LscInputError(f"{flag} must be positive, got {value}")
+        if (self.calib_pool is not None and self.calib_size is not None
+                and self.calib_size > self.calib_pool):
+            raise LscInputError(f"--calib-size {self.calib_size} is larger than --calib-pool "
+                                f"{self.calib_pool}")
+        if self.equalization not in ("auto", "on", "off"):
+            raise LscInputError(f"--equalization {self.equalization!r}: choose auto, on or off")

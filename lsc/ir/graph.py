@@ -1,0 +1,203 @@
+"""Graph helpers every stage shares: lookups, initializers as numpy, naming, toposort.
+
+These operate on ``onnx.ModelProto`` in place or return new protos; they never import
+anything above ``lsc.ir``.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from typing import Iterable
+
+import numpy as np
+import onnx
+from onnx import numpy_helper
+
+
+def initializer_map(graph: onnx.GraphProto) -> dict[str, onnx.TensorProto]:
+    return {t.name: t for t in graph.initializer}
+
+
+def get_constant(graph: onnx.GraphProto, name: str,
+                 inits: dict[str, onnx.TensorProto] | None = None) -> np.ndarray | None:
+    """The value of ``name`` if it is an initializer or the output of a Constant node."""
+    inits = initializer_map(graph) if inits is None else inits
+    if name in inits:
+        return numpy_helper.to_array(inits[name])
+    for node in graph.node:
+        if node.op_type == "Constant" and node.output and node.output[0] == name:
+            return constant_node_value(node)
+    return None
+
+
+def constant_node_value(node: onnx.NodeProto) -> np.ndarray:
+    attr = node.attribute[0]
+    if attr.name == "value":
+        return numpy_helper.to_array(attr.t)
+    if attr.name == "value_float":
+        return np.array(attr.f, dtype=np.float32)
+    if attr.name == "value_floats":
+        return np.array(list(attr.floats), dtype=np.float32)
+    if attr.name == "value_int":
+        return np.array(attr.i, dtype=np.int64)
+    if attr.name == "value_ints":
+        return np.array(list(attr.ints), dtype=np.int64)
+    raise ValueError(f"Constant node {node.name!r}: unsupported attribute {attr.name}")
+
+
+def producers(graph: onnx.GraphProto) -> dict[str, onnx.NodeProto]:
+    """Tensor name → the node that produces it."""
+    return {out: node for node in graph.node for out in node.output if out}
+
+
+def consumers(graph: onnx.GraphProto) -> dict[str, list[onnx.NodeProto]]:
+    """Tensor name → nodes that read it (in graph order, a node once per input slot)."""
+    result: dict[str, list[onnx.NodeProto]] = defaultdict(list)
+    for node in graph.node:
+        for inp in node.input:
+            if inp:
+                result[inp].append(node)
+    return result
+
+
+def graph_output_names(graph: onnx.GraphProto) -> set[str]:
+    return {o.name for o in graph.output}
+
+
+def attr(node: onnx.NodeProto, name: str, default=None):
+    for a in node.attribute:
+        if a.name == name:
+            return onnx.helper.get_attribute_value(a)
+    return default
+
+
+class NameGen:
+    """Fresh tensor/node names that cannot collide with any name already in the graph."""
+
+    def __init__(self, graph: onnx.GraphProto):
+        self._used: set[str] = set()
+        for node in graph.node:
+            self._used.update(node.output)
+            self._used.update(node.input)
+            self._used.add(node.name)
+        self._used.update(t.name for t in graph.initializer)
+        self._used.update(v.name for v in graph.input)
+        self._used.update(v.name for v in graph.output)
+
+    def __call__(self, base: str) -> str:
+        name = base
+        i = 0
+        while name in self._used:
+            i += 1
+            name = f"{base}_{i}"
+        self._used.add(name)
+        return name
+
+
+def topological_sort(graph: onnx.GraphProto) -> None:
+    """Re-order ``graph.node`` topologically, stable w.r.t. the current order.
+
+    Raises ``ValueError`` on a cycle or an input no one produces.
+    """
+    available = {i.name for i in graph.input} | {t.name for t in graph.initializer} | {""}
+    nodes = list(graph.node)
+    produced_by = {}
+    for idx, node in enumerate(nodes):
+        for out in node.output:
+            produced_by[out] = idx
+    deps: list[set[int]] = []
+    for node in nodes:
+        d = set()
+        for inp in _all_inputs(node):
+            if inp in available:
+                continue
+            if inp not in produced_by:
+                raise ValueError(f"node {node.name!r} reads {inp!r}, which nothing produces")
+            d.add(produced_by[inp])
+        deps.append(d)
+    users: dict[int, list[int]] = defaultdict(list)
+    for i, d in enumerate(deps):
+        for j in d:
+            users[j].append(i)
+    import heapq
+
+    remaining = [len(d) for d in deps]
+    ready = [i for i, r in enumerate(remaining) if r == 0]
+    heapq.heapify(ready)
+    order = []
+    while ready:
+        i = heapq.heappop(ready)
+        order.append(i)
+        for u in users[i]:
+            remaining[u] -= 1
+            if remaining[u] == 0:
+                heapq.heappush(ready, u)
+    if len(order) != len(nodes):
+        raise ValueError("graph has a cycle")
+    del graph.node[:]
+    graph.node.extend(nodes[i] for i in order)
+
+
+def _all_inputs(node: onnx.NodeProto) -> Iterable[str]:
+    """Inputs including the outer-scope names read by subgraphs (If/Loop bodies)."""
+    yield from node.input
+    for a in node.attribute:
+        if a.type == onnx.AttributeProto.GRAPH:
+            yield from _outer_refs(a.g)
+        elif a.type == onnx.AttributeProto.GRAPHS:
+            for g in a.graphs:
+                yield from _outer_refs(g)
+
+
+def _outer_refs(g: onnx.GraphProto) -> Iterable[str]:
+    local = {i.name for i in g.input} | {t.name for t in g.initializer}
+    for n in g.node:
+        local.update(n.output)
+    for n in g.node:
+        for inp in _all_inputs(n):
+            if inp and inp not in local:
+                yield inp
+
+
+def value_shapes(model: onnx.ModelProto) -> dict[str, tuple]:
+    """Tensor name → static shape tuple (ints; a symbolic or unknown dim gives None entries).
+
+    Reads graph inputs, outputs, value_info and initializers; run shape inference first.
+    """
+    shapes: dict[str, tuple] = {}
+    g = model.graph
+    for vi in list(g.input) + list(g.value_info) + list(g.output):
+        t = vi.type.tensor_type
+        if t.HasField("shape"):
+            shapes[vi.name] = tuple(d.dim_value if d.HasField("dim_value") else None
+                                    for d in t.shape.dim)
+    for init in g.initializer:
+        shapes[init.name] = tuple(init.dims)
+    return shapes
+
+
+def value_dtypes(model: onnx.ModelProto) -> dict[str, int]:
+    g = model.graph
+    result = {}
+    for vi in list(g.input) + list(g.value_info) + list(g.output):
+        result[vi.name] = vi.type.tensor_type.elem_type
+    for init in g.initializer:
+        result[init.name] = init.data_type
+    return result
+
+
+def count_params(model: onnx.ModelProto) -> int:
+    return int(sum(int(np.prod(t.dims)) if t.dims else 1 for t in model.graph.initializer))
+
+
+def remove_unused_initializers(graph: onnx.GraphProto) -> int:
+    used = set()
+    for node in graph.node:
+        used.update(_all_inputs(node))
+    used.update(o.name for o in graph.output)
+    keep = [t for t in graph.initializer if t.name in used]
+    removed = len(graph.initializer) - len(keep)
+    if removed:
+        del graph.initializer[:]
+        graph.initializer.extend(keep)
+    return removed

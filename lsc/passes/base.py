@@ -1,0 +1,320 @@
+"""Pass base class, rewrite-rule helper and the pass manager.
+
+A pass takes a valid ONNX model and returns a valid ONNX model (checked after every pass,
+FINN-style, so any intermediate can be dumped and resumed). Semantics-preserving passes
+(``preserves_semantics = True``) are tested for ORT equivalence; legalizing passes change
+semantics and measure their deviation: the manager computes, after each of them, the
+cosine similarity and relative L2 of every model output against the unmodified model on
+the context's fidelity inputs.
+
+Fixed-point passes declare ``max_iterations``; the manager re-runs them while they report
+changes, never more than that cap, and records whether they converged.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Protocol
+
+import numpy as np
+import onnx
+
+from lsc.errors import LscInputError, LscInternalError
+
+
+class FeedSource(Protocol):
+    """Anything that yields model feeds: the calibration sources implement this."""
+
+    def feeds(self, limit: int | None = None) -> Iterable[dict[str, np.ndarray]]: ...
+
+
+@dataclass
+class PassContext:
+    """What passes may read besides the model.
+
+    ``fidelity_source`` supplies inputs on which legalizing passes fit their compensation and
+    the manager measures fidelity; ``fidelity_samples`` bounds how many are drawn.
+    """
+
+    fidelity_source: FeedSource | None = None
+    fidelity_samples: int = 8
+    options: dict[str, Any] = field(default_factory=dict)
+    debug: bool = False
+    log: Callable[[str], None] = lambda msg: None
+
+    def sample_feeds(self) -> list[dict[str, np.ndarray]]:
+        if self.fidelity_source is None:
+            return []
+        return list(self.fidelity_source.feeds(self.fidelity_samples))
+
+
+@dataclass
+class PassResult:
+    model: onnx.ModelProto
+    changes: int = 0
+    stats: dict[str, Any] = field(default_factory=dict)
+
+
+class Pass:
+    """One transformation. Subclasses set ``name`` and implement ``run``.
+
+    ``requires``/``ensures`` return None when satisfied or a reason string otherwise.
+    """
+
+    name: str = ""
+    description: str = ""
+    preserves_semantics: bool = True
+    legalizing: bool = False
+    max_iterations: int = 1
+
+    def requires(self, model: onnx.ModelProto) -> str | None:
+        return None
+
+    def run(self, model: onnx.ModelProto, ctx: PassContext) -> PassResult:
+        raise NotImplementedError  # abstract
+
+    def ensures(self, model: onnx.ModelProto) -> str | None:
+        return None
+
+
+class RewriteRule:
+    """Pattern → check (returns a reason when it does not apply) → replacement.
+
+    ``match`` returns either a match object (anything truthy that ``rewrite`` understands) or
+    a ``str`` reason for a near miss, or None when the node is not even a candidate.
+    ``rewrite`` edits the graph in place and returns the number of changes it made.
+    """
+
+    name: str = ""
+
+    def match(self, node: onnx.NodeProto, view: "GraphView"):
+        raise NotImplementedError  # abstract
+
+    def rewrite(self, match, view: "GraphView") -> int:
+        raise NotImplementedError  # abstract
+
+
+class GraphView:
+    """Lookups over a graph that rules share during one sweep; rebuilt after every rewrite."""
+
+    def __init__(self, model: onnx.ModelProto):
+        from lsc.ir import graph as g
+
+        self.model = model
+        self.graph = model.graph
+        self.refresh()
+        self.names = g.NameGen(model.graph)
+
+    def refresh(self) -> None:
+        from lsc.ir import graph as g
+
+        self.producer = g.producers(self.graph)
+        self.consumers = g.consumers(self.graph)
+        self.inits = g.initializer_map(self.graph)
+        self.outputs = g.graph_output_names(self.graph)
+
+    def const(self, name: str) -> np.ndarray | None:
+        from lsc.ir import graph as g
+
+        return g.get_constant(self.graph, name, self.inits)
+
+
+class RuleSetPass(Pass):
+    """A pass made of rewrite rules applied in one sweep per iteration, counting per rule."""
+
+    rules: list[RewriteRule] = []
+
+    def run(self, model: onnx.ModelProto, ctx: PassContext) -> PassResult:
+        view = GraphView(model)
+        counts = {r.name: 0 for r in self.rules}
+        misses: dict[str, list[str]] = {r.name: [] for r in self.rules}
+        changes = 0
+        for rule in self.rules:
+            for node in list(view.graph.node):
+                if not _node_alive(view, node):
+                    continue
+                m = rule.match(node, view)
+                if m is None:
+                    continue
+                if isinstance(m, str):
+                    if len(misses[rule.name]) < 20:
+                        misses[rule.name].append(f"{node.name or node.op_type}: {m}")
+                    continue
+                n = rule.rewrite(m, view)
+                if n:
+                    counts[rule.name] += 1
+                    changes += n
+                    view.refresh()
+        stats: dict[str, Any] = {"rules": counts}
+        if ctx.debug:
+            stats["near_misses"] = {k: v for k, v in misses.items() if v}
+        return PassResult(model, changes, stats)
+
+
+def _node_alive(view: GraphView, node: onnx.NodeProto) -> bool:
+    return any(n is node for n in view.graph.node)
+
+
+def infer_shapes(model: onnx.ModelProto) -> onnx.ModelProto:
+    """Shape inference with stale value_info dropped first (passes change shapes)."""
+    m = onnx.ModelProto()
+    m.CopyFrom(model)
+    del m.graph.value_info[:]
+    try:
+        return onnx.shape_inference.infer_shapes(m, strict_mode=False, data_prop=True)
+    except Exception:  # inference is best effort; the checker decides validity
+        return m
+
+
+def output_fidelity(reference: dict[str, np.ndarray],
+                    candidate: dict[str, np.ndarray]) -> dict[str, dict[str, float]]:
+    """Per output: cosine similarity and relative L2 (||c - r|| / ||r||), float64."""
+    result = {}
+    for name, ref in reference.items():
+        r = np.asarray(ref, dtype=np.float64).ravel()
+        c = np.asarray(candidate[name], dtype=np.float64).ravel()
+        nr, nc = np.linalg.norm(r), np.linalg.norm(c)
+        cos = float(r @ c / (nr * nc)) if nr > 0 and nc > 0 else float(nr == nc)
+        rel = float(np.linalg.norm(c - r) / nr) if nr > 0 else float(np.linalg.norm(c))
+        result[name] = {"cosine": cos, "rel_l2": rel}
+    return result
+
+
+def fidelity_over(reference_model: onnx.ModelProto, model: onnx.ModelProto,
+                  feeds: list[dict[str, np.ndarray]]) -> dict[str, dict[str, float]]:
+    """Fidelity of ``model`` vs ``reference_model`` pooled over ``feeds`` (all outputs)."""
+    from lsc.ir.ort import make_session
+
+    ref_sess, sess = make_session(reference_model), make_session(model)
+    names = [o.name for o in ref_sess.get_outputs()]
+    refs: dict[str, list] = {n: [] for n in names}
+    cands: dict[str, list] = {n: [] for n in names}
+    for f in feeds:
+        for n, v in zip(names, ref_sess.run(names, f)):
+            refs[n].append(v.ravel())
+        for n, v in zip(names, sess.run(names, f)):
+            cands[n].append(v.ravel())
+    return output_fidelity({n: np.concatenate(v) for n, v in refs.items()},
+                           {n: np.concatenate(v) for n, v in cands.items()})
+
+
+@dataclass
+class PassRecord:
+    name: str
+    changes: int
+    seconds: float
+    iterations: int
+    converged: bool
+    preserves_semantics: bool
+    stats: dict[str, Any]
+    fidelity: dict[str, dict[str, float]] | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        d = {"name": self.name, "changes": self.changes, "seconds": round(self.seconds, 4),
+             "iterations": self.iterations, "converged": self.converged,
+             "preserves_semantics": self.preserves_semantics, "stats": self.stats}
+        if self.fidelity is not None:
+            d["fidelity"] = self.fidelity
+        return d
+
+
+class PassManager:
+    """Runs passes in order, checks the model after each, records stats, dumps on request."""
+
+    def __init__(self, passes: list[Pass], dump_after: Path | None = None,
+                 check: bool = True):
+        self.passes = passes
+        self.dump_after = dump_after
+        self.check = check
+        self.records: list[PassRecord] = []
+
+    def run(self, model: onnx.ModelProto, ctx: PassContext) -> onnx.ModelProto:
+        reference = model
+        feeds: list[dict[str, np.ndarray]] | None = None
+        for index, p in enumerate(self.passes):
+            reason = p.requires(model)
+            if reason:
+                raise LscInternalError(f"pass {p.name}: precondition failed: {reason}")
+            start = time.perf_counter()
+            total, iterations, stats, converged = 0, 0, {}, True
+            while True:
+                iterations += 1
+                result = p.run(model, ctx)
+                model = result.model
+                total += result.changes
+                _merge_stats(stats, result.stats)
+                if result.changes == 0 or iterations >= p.max_iterations:
+                    converged = result.changes == 0 or p.max_iterations == 1
+                    break
+            if total:
+                model = infer_shapes(model)
+            seconds = time.perf_counter() - start
+            reason = p.ensures(model)
+            if reason:
+                raise LscInternalError(f"pass {p.name}: postcondition failed: {reason}")
+            if self.check:
+                try:
+                    onnx.checker.check_model(model)
+                except onnx.checker.ValidationError as exc:
+                    raise LscInternalError(
+                        f"pass {p.name} produced an invalid model: {str(exc).splitlines()[0]}")
+            record = PassRecord(p.name, total, seconds, iterations, converged,
+                                p.preserves_semantics, stats)
+            if not p.preserves_semantics and ctx.fidelity_source is not None:
+                if feeds is None:
+                    feeds = ctx.sample_feeds()
+                record.fidelity = fidelity_over(reference, model, feeds)
+            self.records.append(record)
+            ctx.log(_summary_line(record))
+            if self.dump_after is not None:
+                self.dump_after.mkdir(parents=True, exist_ok=True)
+                onnx.save(model, str(self.dump_after / f"{index:02d}_{p.name}.onnx"))
+        return model
+
+
+def _merge_stats(acc: dict, new: dict) -> None:
+    for k, v in new.items():
+        if isinstance(v, (int, float)) and not isinstance(v, bool) and isinstance(acc.get(k), (int, float)):
+            acc[k] = acc[k] + v
+        elif isinstance(v, dict) and isinstance(acc.get(k), dict):
+            _merge_stats(acc[k], v)
+        else:
+            acc[k] = v
+
+
+def _summary_line(r: PassRecord) -> str:
+    line = f"  pass {r.name:<28} changes {r.changes:>5}  {r.seconds * 1000:8.1f} ms"
+    if r.fidelity:
+        worst = min(r.fidelity.items(), key=lambda kv: kv[1]["cosine"])
+        line += (f"  fidelity: min cosine {worst[1]['cosine']:.6f} ({worst[0]}), "
+                 f"max rel-L2 {max(v['rel_l2'] for v in r.fidelity.values()):.4g}")
+    return line
+
+
+# ---------------------------------------------------------------------------------------
+# Registry: passes register themselves by name; the driver builds pipelines from names.
+
+_REGISTRY: dict[str, type[Pass]] = {}
+
+
+def register(cls: type[Pass]) -> type[Pass]:
+    if not cls.name:
+        raise LscInternalError(f"pass class {cls.__name__} has no name")
+    _REGISTRY[cls.name] = cls
+    return cls
+
+
+def registered() -> dict[str, type[Pass]]:
+    import lsc.passes.pipeline  # noqa: F401  (imports every pass module, which registers)
+
+    return dict(_REGISTRY)
+
+
+def build_pipeline(names: list[str]) -> list[Pass]:
+    reg = registered()
+    unknown = [n for n in names if n not in reg]
+    if unknown:
+        raise LscInputError(f"unknown pass {unknown[0]!r} (known: {', '.join(sorted(reg))})")
+    return [reg[n]() for n in names]
