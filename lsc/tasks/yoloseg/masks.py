@@ -1,0 +1,136 @@
+"""Instance-mask reconstruction from YOLO-seg prototypes, on preallocated buffers.
+
+Math (the definition; ``reference.py`` spells it out over whole frames): for detection i
+with coefficients c_i (nm,) and prototypes P (nm, ph, pw),
+
+    prob_i = sigmoid(c_i . P)                                  at proto resolution
+    crop   : prob_i[y, x] = 0 unless y1' <= y < y2' and x1' <= x < x2'
+             with the box scaled to proto pixels, x' = x * float32(pw / W), y' = y * float32(ph / H)
+    up_i   = bilinear resize of prob_i to (H, W)               (cv2.INTER_LINEAR, half-pixel centres)
+    mask_i = up_i > 0.5
+
+Only the box matters: outside the crop the probability is exactly 0, so the work is done on
+a window. Integer pixels with y1' <= y < y2' are y in [ceil(y1'), ceil(y2')), clipped to the
+image. When H = r_y ph and W = r_x pw with r_y, r_x powers of two (YOLO: r = 4), the window is
+the crop grown by one zero pixel per side (clipped to the image), and it is resized by the
+same factor r to the output rectangle it covers. That is bit-identical to resizing the full
+frame: with scale 1/r exact, every output pixel inside the rectangle has the same source
+pixels and weights, the ones that fall past the window edge read zeros either way, and
+every output pixel outside the rectangle interpolates zeros only. Otherwise the window is
+the whole prototype frame, resized to (H, W) (the same result, only slower).
+
+Buffers: the (max_det, H, W) bool mask stack, window scratch at proto and input resolution,
+and each slot's last written rectangle (cleared before the slot is reused), so a frame
+writes into memory that already exists. Every numpy call runs on contiguous arrays or a
+plain copy, which keeps numpy's iterator from allocating buffers.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from lsc.errors import LscInputError
+
+
+def _pow2_ratio(big: int, small: int) -> int:
+    """r when big == r * small with r a power of two, else 0."""
+    if small <= 0 or big % small:
+        return 0
+    r = big // small
+    return r if r & (r - 1) == 0 else 0
+
+
+class MaskAssembler:
+    """Builds ``masks[:k]`` (bool, input resolution) for k detections, reusing all memory."""
+
+    def __init__(self, input_hw: tuple[int, int], proto_hw: tuple[int, int], num_masks: int, max_det: int) -> None:
+        H, W = (int(v) for v in input_hw)
+        ph, pw = (int(v) for v in proto_hw)
+        if min(H, W, ph, pw, num_masks, max_det) < 1:
+            raise LscInputError(f"mask assembler needs positive sizes, got input {input_hw}, proto {proto_hw}")
+        self.H, self.W, self.ph, self.pw = H, W, ph, pw
+        self.num_masks = int(num_masks)
+        self.max_det = int(max_det)
+        self.ratio_x = np.float32(pw / W)
+        self.ratio_y = np.float32(ph / H)
+        ry, rx = _pow2_ratio(H, ph), _pow2_ratio(W, pw)
+        self.windowed = bool(ry and rx)
+        self.ry, self.rx = ry, rx
+        self.masks = np.zeros((self.max_det, H, W), dtype=bool)
+        self._dirty = np.zeros((self.max_det, 4), dtype=np.int64)  # y0, y1, x0, x1 last written
+        self._win = np.zeros(ph * pw, dtype=np.float32)
+        self._up = np.zeros(H * W, dtype=np.float32)
+        self._bin = np.zeros(H * W, dtype=bool)
+        self._bf = np.zeros(4 * self.max_det, dtype=np.float32)
+        self._bi = np.zeros(4 * self.max_det, dtype=np.int64)
+        self._half = np.float32(0.5)
+        self._one = np.float32(1.0)
+
+    def crop_bounds(self, boxes: np.ndarray, k: int) -> np.ndarray:
+        """(4, k) int64 rows x0, y0, x1, y1: the crop is [y0, y1) x [x0, x1) in proto pixels."""
+        bf = self._bf[: 4 * k].reshape(4, k)
+        lim = (self.pw, self.ph, self.pw, self.ph)
+        ratio = (self.ratio_x, self.ratio_y, self.ratio_x, self.ratio_y)
+        for c in range(4):
+            row = bf[c]
+            np.multiply(boxes[:k, c], ratio[c], out=row)
+            np.ceil(row, out=row)
+            np.fmax(row, 0.0, out=row)
+            np.fmin(row, lim[c], out=row)
+        bi = self._bi[: 4 * k].reshape(4, k)
+        np.copyto(bi, bf, casting="unsafe")
+        return bi
+
+    def run(self, protos: np.ndarray, coeffs: np.ndarray, boxes: np.ndarray, k: int) -> np.ndarray:
+        """Masks for the first k detections; returns a view ``masks[:k]``.
+
+        ``protos`` (nm, ph, pw) float32 C-contiguous; ``coeffs`` (>=k, nm) float32 C-contiguous;
+        ``boxes`` (>=k, 4) float32 xyxy in input pixels.
+        """
+        if k > self.max_det:
+            raise LscInputError(f"{k} detections exceed max_det {self.max_det}")
+        masks, dirty = self.masks, self._dirty
+        if k == 0:
+            return masks[:0]
+        bi = self.crop_bounds(boxes, k)
+        ph, pw, H, W = self.ph, self.pw, self.H, self.W
+        ry, rx = self.ry, self.rx
+        with np.errstate(over="ignore"):
+            for i in range(k):
+                x0, y0, x1, y1 = bi.item(0, i), bi.item(1, i), bi.item(2, i), bi.item(3, i)
+                plane = masks[i]
+                oy0, oy1, ox0, ox1 = dirty.item(i, 0), dirty.item(i, 1), dirty.item(i, 2), dirty.item(i, 3)
+                if y1 <= y0 or x1 <= x0:  # empty crop: an all-false mask
+                    if oy1 > oy0:
+                        plane[oy0:oy1, ox0:ox1] = False
+                        dirty[i] = 0
+                    continue
+                if self.windowed:
+                    a, b = max(y0 - 1, 0), min(y1 + 1, ph)
+                    c, d = max(x0 - 1, 0), min(x1 + 1, pw)
+                    Y0, Y1, X0, X1 = a * ry, b * ry, c * rx, d * rx
+                else:
+                    a, b, c, d = 0, ph, 0, pw
+                    Y0, Y1, X0, X1 = 0, H, 0, W
+                wh, ww = b - a, d - c
+                win = self._win[: wh * ww].reshape(wh, ww)
+                win.fill(-np.inf)  # sigmoid(-inf) = 0: the crop
+                np.matmul(coeffs[i], protos[:, y0:y1, x0:x1].transpose(1, 0, 2), out=win[y0 - a : y1 - a, x0 - c : x1 - c])
+                np.negative(win, out=win)
+                np.exp(win, out=win)
+                np.add(win, self._one, out=win)
+                np.reciprocal(win, out=win)
+                uh, uw = Y1 - Y0, X1 - X0
+                up = self._up[: uh * uw].reshape(uh, uw)
+                cv2.resize(win, (uw, uh), dst=up, interpolation=cv2.INTER_LINEAR)
+                if oy1 > oy0 and not (Y0 <= oy0 and oy1 <= Y1 and X0 <= ox0 and ox1 <= X1):
+                    plane[oy0:oy1, ox0:ox1] = False
+                if uh == H and uw == W:
+                    np.greater(up, self._half, out=plane)
+                else:
+                    binw = self._bin[: uh * uw].reshape(uh, uw)
+                    np.greater(up, self._half, out=binw)
+                    np.copyto(plane[Y0:Y1, X0:X1], binw)
+                dirty[i, 0], dirty[i, 1], dirty[i, 2], dirty[i, 3] = Y0, Y1, X0, X1
+        return masks[:k]
