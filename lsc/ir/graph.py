@@ -108,7 +108,7 @@ def topological_sort(graph: onnx.GraphProto) -> None:
     deps: list[set[int]] = []
     for node in nodes:
         d = set()
-        for inp in _all_inputs(node):
+        for inp in node_inputs(node):
             if inp in available:
                 continue
             if inp not in produced_by:
@@ -138,7 +138,7 @@ def topological_sort(graph: onnx.GraphProto) -> None:
     graph.node.extend(nodes[i] for i in order)
 
 
-def _all_inputs(node: onnx.NodeProto) -> Iterable[str]:
+def node_inputs(node: onnx.NodeProto) -> Iterable[str]:
     """Inputs including the outer-scope names read by subgraphs (If/Loop bodies)."""
     yield from node.input
     for a in node.attribute:
@@ -154,7 +154,7 @@ def _outer_refs(g: onnx.GraphProto) -> Iterable[str]:
     for n in g.node:
         local.update(n.output)
     for n in g.node:
-        for inp in _all_inputs(n):
+        for inp in node_inputs(n):
             if inp and inp not in local:
                 yield inp
 
@@ -193,7 +193,7 @@ def count_params(model: onnx.ModelProto) -> int:
 def remove_unused_initializers(graph: onnx.GraphProto) -> int:
     used = set()
     for node in graph.node:
-        used.update(_all_inputs(node))
+        used.update(node_inputs(node))
     used.update(o.name for o in graph.output)
     keep = [t for t in graph.initializer if t.name in used]
     removed = len(graph.initializer) - len(keep)

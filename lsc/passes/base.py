@@ -132,8 +132,9 @@ class RuleSetPass(Pass):
         misses: dict[str, list[str]] = {r.name: [] for r in self.rules}
         changes = 0
         for rule in self.rules:
+            live = {id(n) for n in view.graph.node}
             for node in list(view.graph.node):
-                if not _node_alive(view, node):
+                if id(node) not in live:
                     continue
                 m = rule.match(node, view)
                 if m is None:
@@ -147,14 +148,11 @@ class RuleSetPass(Pass):
                     counts[rule.name] += 1
                     changes += n
                     view.refresh()
+                    live = {id(x) for x in view.graph.node}
         stats: dict[str, Any] = {"rules": counts}
         if ctx.debug:
             stats["near_misses"] = {k: v for k, v in misses.items() if v}
         return PassResult(model, changes, stats)
-
-
-def _node_alive(view: GraphView, node: onnx.NodeProto) -> bool:
-    return any(n is node for n in view.graph.node)
 
 
 def infer_shapes(model: onnx.ModelProto) -> onnx.ModelProto:
@@ -231,7 +229,11 @@ class PassManager:
         self.records: list[PassRecord] = []
 
     def run(self, model: onnx.ModelProto, ctx: PassContext) -> onnx.ModelProto:
-        reference = model
+        # Passes edit the model they are given; fidelity is measured against an untouched copy.
+        reference = None
+        if ctx.fidelity_source is not None and any(not p.preserves_semantics for p in self.passes):
+            reference = onnx.ModelProto()
+            reference.CopyFrom(model)
         feeds: list[dict[str, np.ndarray]] | None = None
         for index, p in enumerate(self.passes):
             reason = p.requires(model)
@@ -262,7 +264,7 @@ class PassManager:
                         f"pass {p.name} produced an invalid model: {str(exc).splitlines()[0]}")
             record = PassRecord(p.name, total, seconds, iterations, converged,
                                 p.preserves_semantics, stats)
-            if not p.preserves_semantics and ctx.fidelity_source is not None:
+            if not p.preserves_semantics and reference is not None:
                 if feeds is None:
                     feeds = ctx.sample_feeds()
                 record.fidelity = fidelity_over(reference, model, feeds)
