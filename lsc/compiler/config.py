@@ -7,7 +7,7 @@ from pathlib import Path
 
 from lsc.errors import LscInputError
 
-CALIB_METHODS = ("avis", "random", "coverage")
+CALIB_METHODS = ("avis", "random", "kcenter")
 
 
 @dataclass(frozen=True)
@@ -23,7 +23,7 @@ class CompileOptions:
     seed: int = 0
     bias_correction: bool = True
     equalization: str = "auto"  # auto | on | off
-    preprocess: str = "letterbox"
+    preprocess: str = "yolo"
     passes: tuple[str, ...] | None = None
     skip_passes: tuple[str, ...] = ()
     legalize: bool = True
