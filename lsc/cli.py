@@ -1,0 +1,158 @@
+"""The `lsc` command line: parse, call the library, print. No logic lives here."""
+
+from __future__ import annotations
+
+import json
+import sys
+import traceback
+from pathlib import Path
+
+import click
+
+from lsc.errors import LscError, LscInputError
+
+_DEBUG = {"on": False}
+
+
+def _emit_json(obj) -> None:
+    from lsc.compiler.report import dumps
+
+    click.echo(dumps(obj), nl=False)
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(package_name="lsc", prog_name="lsc")
+@click.option("--debug", is_flag=True, help="Show tracebacks and near-miss details.")
+def cli(debug: bool) -> None:
+    """lsc: compile ONNX instance-segmentation models for DPU-class INT8 accelerators."""
+    _DEBUG["on"] = _DEBUG["on"] or debug
+
+
+@cli.command("compile")
+@click.argument("model", type=click.Path(path_type=Path))
+@click.option("-o", "--out-dir", type=click.Path(path_type=Path), default=None,
+              help="Output directory (default: <model stem>.lsc beside the model).")
+@click.option("--target", default="dpuczdx8g-isa1-b4096", show_default=True,
+              help="DPU target name (see `lsc targets`).")
+@click.option("--input-shape", "input_shapes", multiple=True, metavar="NAME=1x3xHxW",
+              help="Pin a model input's shape (repeatable).")
+@click.option("--calib", type=click.Path(path_type=Path), default=None,
+              help="Calibration images (folder) or arrays (.npy/.npz); default: built-in "
+                   "synthetic lunar scenes.")
+@click.option("--calib-method", type=click.Choice(["avis", "random", "kcenter"]), default=None,
+              help="Calibration image selection (default documented in docs/calibration.md).")
+@click.option("--calib-pool", type=int, default=None, help="Candidate pool size N.")
+@click.option("--calib-size", type=int, default=None, help="Calibration set size K.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed for every RNG.")
+@click.option("--bias-correction/--no-bias-correction", default=True, show_default=True)
+@click.option("--equalization", type=click.Choice(["auto", "on", "off"]), default="auto",
+              show_default=True, help="Cross-layer equalization.")
+@click.option("--preprocess", default="yolo", show_default=True,
+              help="Image preprocessing for --calib folders (see docs/calibration.md).")
+@click.option("--passes", default=None, metavar="LIST",
+              help="Comma-separated pass names to run instead of the default pipeline.")
+@click.option("--skip-pass", "skip_passes", multiple=True, metavar="NAME",
+              help="Skip a pass of the pipeline (repeatable).")
+@click.option("--no-legalize", is_flag=True, help="Skip the legalizing (semantics-changing) "
+              "passes, to see the fallbacks of the unmodified graph.")
+@click.option("--no-silu-compensation", is_flag=True,
+              help="SiLU→HardSwish without the bias compensation of the following convs.")
+@click.option("--dump-after", type=click.Path(path_type=Path), default=None,
+              help="Write the model after each pass into this directory.")
+@click.option("--json", "as_json", is_flag=True, help="Print report.json instead of text.")
+@click.option("--debug", is_flag=True, help="Show tracebacks and near-miss details.")
+def compile_cmd(model, out_dir, target, input_shapes, calib, calib_method, calib_pool,
+                calib_size, seed, bias_correction, equalization, preprocess, passes,
+                skip_passes, no_legalize, no_silu_compensation, dump_after, as_json, debug):
+    """Compile MODEL.onnx into OUT_DIR (optimized.onnx, quantized.onnx, model.xmodel, report.json)."""
+    from lsc.compiler.config import CompileOptions
+    from lsc.compiler.driver import compile_model
+    from lsc.compiler.importer import parse_input_shapes
+
+    _DEBUG["on"] = _DEBUG["on"] or debug
+    pass_list = None
+    if passes is not None:
+        pass_list = tuple(p.strip() for p in passes.split(",") if p.strip())
+        if not pass_list:
+            raise LscInputError("--passes is empty: give a comma-separated list of pass names")
+    opts = CompileOptions(
+        model=model, out_dir=out_dir, target=target,
+        input_shapes=parse_input_shapes(input_shapes), calib=calib, calib_method=calib_method,
+        calib_pool=calib_pool, calib_size=calib_size, seed=seed,
+        bias_correction=bias_correction, equalization=equalization, preprocess=preprocess,
+        passes=pass_list, skip_passes=tuple(skip_passes), legalize=not no_legalize,
+        silu_compensation=not no_silu_compensation, dump_after=dump_after, debug=_DEBUG["on"])
+    log = (lambda msg: click.echo(msg, err=True)) if as_json else click.echo
+    result = compile_model(opts, log=log)
+    if as_json:
+        _emit_json(result.report)
+
+
+@cli.command("report")
+@click.argument("out_dir", type=click.Path(path_type=Path))
+@click.option("--json", "as_json", is_flag=True, help="Print report.json.")
+def report_cmd(out_dir, as_json):
+    """Re-print the fallback report and summary of a compile output directory."""
+    from lsc.compiler import report as report_io
+    from lsc.compiler.summary import format_compile_summary
+
+    report = report_io.load(out_dir)
+    if as_json:
+        _emit_json(report)
+    else:
+        click.echo(format_compile_summary(report))
+
+
+@cli.command("targets")
+@click.option("--json", "as_json", is_flag=True)
+def targets_cmd(as_json):
+    """List the DPU targets lsc knows."""
+    from lsc.backends.dpu.target import format_targets, list_targets
+
+    if as_json:
+        _emit_json([t.summary() for t in list_targets()])
+    else:
+        click.echo(format_targets())
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    _DEBUG["on"] = "--debug" in argv
+    try:
+        cli.main(args=argv, prog_name="lsc", standalone_mode=False)
+    except click.exceptions.Exit as exc:
+        return exc.exit_code
+    except click.exceptions.Abort:
+        click.echo("lsc: aborted", err=True)
+        return 1
+    except click.ClickException as exc:
+        click.echo(f"lsc: error: {exc.format_message()}", err=True)
+        return 2
+    except LscError as exc:
+        if _DEBUG["on"]:
+            traceback.print_exc()
+        click.echo(f"lsc: error: {_one_line(str(exc))}", err=True)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        click.echo("lsc: interrupted", err=True)
+        return 130
+    except Exception as exc:  # an lsc bug: say so in one line unless --debug
+        if _DEBUG["on"]:
+            traceback.print_exc()
+        click.echo(f"lsc: internal error: {type(exc).__name__}: {_one_line(str(exc))} "
+                   f"(rerun with --debug for the traceback)", err=True)
+        return 1
+    return 0
+
+
+def _one_line(msg: str) -> str:
+    return " ".join(msg.split()) if msg else "(no message)"
+
+
+def entry() -> None:
+    """Console-script entry point."""
+    sys.exit(main())
+
+
+if __name__ == "__main__":
+    entry()
