@@ -115,6 +115,98 @@ def targets_cmd(as_json):
         click.echo(format_targets())
 
 
+@cli.command("run")
+@click.argument("artifact", type=click.Path(path_type=Path))
+@click.option("--input", "inputs", multiple=True, required=True, type=click.Path(path_type=Path),
+              help="Image (.png/.jpg), .npy or .npz input (repeatable).")
+@click.option("--backend", type=click.Choice(["dpu", "ort", "fp32"]), default=None,
+              help="dpu: model.xmodel in the simulator; ort: quantized.onnx; fp32: optimized.onnx.")
+@click.option("-o", "--output", type=click.Path(path_type=Path), default=None,
+              help="Write every output to this .npz (stacked over inputs).")
+@click.option("--json", "as_json", is_flag=True)
+def run_cmd(artifact, inputs, backend, output, as_json):
+    """Run a compiled artifact (model.xmodel, an .onnx, or OUT_DIR) on input files."""
+    from lsc.compiler.run import format_outputs, run_artifact, save_outputs
+
+    used, path, results = run_artifact(artifact, list(inputs), backend)
+    if output is not None:
+        save_outputs(output, results)
+    if as_json:
+        _emit_json({"backend": used, "artifact": str(path), "outputs": [
+            {k: {"shape": list(v.shape), "dtype": str(v.dtype)} for k, v in r.items()}
+            for r in results], "saved": str(output) if output else None})
+    else:
+        click.echo(f"backend {used}: {path}")
+        click.echo(format_outputs(results))
+        if output is not None:
+            click.echo(f"wrote {output}")
+
+
+@cli.command("diff")
+@click.argument("out_dir", type=click.Path(path_type=Path))
+@click.option("--inputs", type=click.Path(path_type=Path), default=None,
+              help="Images/.npy/.npz (file or folder); default: held-out synthetic lunar scenes.")
+@click.option("-n", "count", type=int, default=4, show_default=True, help="Number of inputs.")
+@click.option("--per-layer", is_flag=True, help="Compare every DPU-subgraph tensor too.")
+@click.option("--json", "as_json", is_flag=True)
+def diff_cmd(out_dir, inputs, count, per_layer, as_json):
+    """Compare the DPU simulator with the ONNX Runtime reference on the same inputs."""
+    from lsc.backends.dpu.diff import diff_backends
+
+    result = diff_backends(out_dir, inputs, count, per_layer)
+    if as_json:
+        _emit_json(result.to_json())
+    else:
+        click.echo(result.format())
+
+
+@cli.command("inspect")
+@click.argument("xmodel", type=click.Path(path_type=Path))
+@click.option("--asm", is_flag=True, help="Print the disassembly of the instruction stream.")
+@click.option("--json", "as_json", is_flag=True)
+def inspect_cmd(xmodel, asm, as_json):
+    """Print an xmodel's sections, checksums, subgraphs, memory map and instruction counts."""
+    from lsc.backends.dpu.inspect import inspect_json, inspect_xmodel
+
+    if as_json:
+        _emit_json(inspect_json(xmodel))
+    else:
+        click.echo(inspect_xmodel(xmodel, asm=asm))
+
+
+@cli.group("data")
+def data_group():
+    """Datasets."""
+
+
+@data_group.command("lunar")
+@click.argument("out_dir", type=click.Path(path_type=Path))
+@click.option("--train", type=int, default=0, show_default=True)
+@click.option("--val", type=int, default=0, show_default=True)
+@click.option("--test", type=int, default=0, show_default=True)
+@click.option("--calib", type=int, default=0, show_default=True)
+@click.option("--size", default="640x640", show_default=True, metavar="HxW")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--formats", default="yolo,coco", show_default=True)
+@click.option("--overwrite", is_flag=True)
+def data_lunar_cmd(out_dir, train, val, test, calib, size, seed, formats, overwrite):
+    """Write a synthetic lunar rock/crater dataset (YOLO-seg and COCO formats)."""
+    from lsc.compiler.importer import parse_hw
+    from lsc.data.lunar import write_dataset
+
+    splits = {k: v for k, v in (("train", train), ("val", val), ("test", test),
+                                ("calib", calib)) if v}
+    if not splits:
+        raise LscInputError("give at least one of --train/--val/--test/--calib N")
+    if any(v < 0 for v in splits.values()):
+        raise LscInputError("split sizes must be positive")
+    manifest = write_dataset(out_dir, splits, size=parse_hw(size), seed=seed,
+                             formats=tuple(f.strip() for f in formats.split(",") if f.strip()),
+                             overwrite=overwrite, log=click.echo)
+    click.echo(f"wrote {out_dir}: " + ", ".join(f"{k} {v}" for k, v in splits.items())
+               + f" ({manifest.get('generation_seconds', 0):.1f} s)")
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     _DEBUG["on"] = "--debug" in argv

@@ -29,7 +29,7 @@ class CompileOptions:
     legalize: bool = True
     silu_compensation: bool = True
     dump_after: Path | None = None
-    fidelity_samples: int = 4
+    fidelity_samples: int = 8
     emit_xmodel: bool = True
     debug: bool = False
 

@@ -1,8 +1,9 @@
 """The compile driver: runs the stages in order and writes OUT_DIR atomically.
 
-import → passes (optimized.onnx) → partition → calibration + quantization (quantized.onnx)
-→ DPU backend (model.xmodel) → report.json. Every input is validated before anything is
-written; the output directory appears only when every stage succeeded.
+import → passes (optimized.onnx) → partition (fallback report) → calibration + INT8
+quantization (quantized.onnx) → DPU backend (model.xmodel) → report.json. Every flag and
+input is validated before anything is written; the output directory appears only when every
+stage succeeded (lsc.compiler.outdir).
 """
 
 from __future__ import annotations
@@ -21,6 +22,11 @@ from lsc.compiler.outdir import atomic_dir, check_destination
 from lsc.passes.base import PassContext, PassManager, build_pipeline
 from lsc.passes.pipeline import select_passes
 
+# Defaults of the calibration stage (docs/calibration.md says why these).
+DEFAULT_CALIB_METHOD = "avis"
+DEFAULT_CALIB_POOL = 64
+DEFAULT_CALIB_SIZE = 32
+
 
 @dataclass
 class CompileResult:
@@ -28,56 +34,99 @@ class CompileResult:
     report: dict[str, Any]
 
 
-def _fidelity_source(opts: CompileOptions, model: onnx.ModelProto):
-    from lsc.calib.sources import open_source
+class _Stages:
+    """Wall time per stage, for report.json's ``stage_seconds``."""
 
-    return open_source(opts.calib, model, preprocess=opts.preprocess, seed=opts.seed,
-                       pool=opts.calib_pool)
+    def __init__(self):
+        self.seconds: dict[str, float] = {}
+
+    def timed(self, name: str, fn, *args, **kwargs):
+        t0 = time.perf_counter()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            self.seconds[name] = round(time.perf_counter() - t0, 4)
 
 
 def compile_model(opts: CompileOptions, log: Callable[[str], None] = print) -> CompileResult:
+    from lsc.backends.dpu.arch import arch_from_data
+    from lsc.backends.dpu.backend import DpuBackend
+    from lsc.backends.dpu.target import load_target
+    from lsc.calib.quantize import QuantConfig, quantize
+    from lsc.calib.sources import open_source
+    from lsc.compiler.fallback_report import format_report
+    from lsc.passes.partition import dpu_nodes, partition
+
     opts.validate()
     out_dir = opts.resolved_out_dir()
     check_destination(out_dir)
     pass_names = select_passes(list(opts.passes) if opts.passes else None,
                                list(opts.skip_passes), opts.legalize)
-    stage_seconds: dict[str, float] = {}
+    target = load_target(opts.target)
+    pool = opts.calib_pool or DEFAULT_CALIB_POOL
+    size = opts.calib_size or min(DEFAULT_CALIB_SIZE, pool)
+    qcfg = QuantConfig(method=opts.calib_method or DEFAULT_CALIB_METHOD, size=size,
+                       seed=opts.seed, bias_correction=opts.bias_correction,
+                       equalization=opts.equalization)
+    qcfg.validate()
+    stages = _Stages()
 
-    t0 = time.perf_counter()
-    imported = import_model(opts.model, opts.input_shapes)
-    stage_seconds["import"] = time.perf_counter() - t0
+    imported = stages.timed("import", import_model, opts.model, opts.input_shapes)
     log(f"lsc: imported {opts.model} (opset {imported.source_opset}"
         + (f" → {imported.opset}" if imported.opset != imported.source_opset else "")
         + f", {len(imported.model.graph.node)} nodes)")
+    model_json = {"path": str(opts.model), "sha256": imported.sha256,
+                  "source_opset": imported.source_opset, "opset": imported.opset,
+                  **model_summary(imported.model)}
 
-    source = _fidelity_source(opts, imported.model)
-    log(f"lsc: calibration source: {source.describe()}")
+    source = open_source(opts.calib, imported.model, pool=pool, default_count=pool,
+                         seed=opts.seed, convention=opts.preprocess)
+    if len(source) < size:
+        from lsc.errors import LscInputError
 
-    t0 = time.perf_counter()
+        raise LscInputError(f"--calib-size {size} is larger than the calibration pool "
+                            f"({len(source)} usable inputs)")
+    log(f"lsc: calibration source: {source.info()['description']}"
+        + (" (no --calib given: the built-in default)" if opts.calib is None else ""))
+
     ctx = PassContext(fidelity_source=source, fidelity_samples=opts.fidelity_samples,
                       options={"silu_compensation": opts.silu_compensation},
                       debug=opts.debug, log=log)
     manager = PassManager(build_pipeline(pass_names), dump_after=opts.dump_after)
-    optimized = manager.run(imported.model, ctx)
-    stage_seconds["passes"] = time.perf_counter() - t0
+    log("lsc: passes")
+    optimized = stages.timed("passes", manager.run, imported.model, ctx)
+
+    part = stages.timed("partition", partition, optimized, target)
+    part_json = part.to_json()
+    log(format_report(part_json))
+
+    log(f"lsc: calibrating ({qcfg.method}, K={size} of {len(source)}) and quantizing")
+    qres = stages.timed("quantize", quantize, optimized, dpu_nodes(part), source, qcfg, log)
+
+    backend = DpuBackend(arch_from_data(target.data, target.name))
+    xmodel, dpu_json = stages.timed("dpu", backend.compile, qres.model, part_json)
+    log(f"lsc: DPU binary {len(xmodel)} bytes, {dpu_json['instruction_count']} instructions, "
+        f"estimated {dpu_json['estimated_latency']['latency_ms']:.2f} ms on {target.name}")
 
     report: dict[str, Any] = {
         "schema_version": report_io.SCHEMA_VERSION,
         "lsc_version": _version(),
-        "target": opts.target,
-        "model": {"path": str(opts.model), "sha256": imported.sha256,
-                  "source_opset": imported.source_opset, "opset": imported.opset,
-                  **model_summary(imported.model)},
-        "options": _options_json(opts, pass_names),
+        "target": target.name,
+        "model": model_json,
+        "options": _options_json(opts, pass_names, qcfg),
         "passes": [r.to_json() for r in manager.records],
         "optimized": model_summary(optimized),
+        "partition": part_json,
+        **qres.report_sections,
+        "backends": {"dpu": dpu_json},
     }
-
     with atomic_dir(out_dir) as tmp:
         onnx.save(optimized, str(tmp / "optimized.onnx"))
-        report["stage_seconds"] = {k: round(v, 4) for k, v in stage_seconds.items()}
+        onnx.save(qres.model, str(tmp / "quantized.onnx"))
+        (tmp / "model.xmodel").write_bytes(xmodel)
+        report["stage_seconds"] = stages.seconds
         (tmp / report_io.REPORT_NAME).write_text(report_io.dumps(report))
-    log(f"lsc: wrote {out_dir}")
+    log(f"lsc: wrote {out_dir}/ (optimized.onnx, quantized.onnx, model.xmodel, report.json)")
     return CompileResult(out_dir, report)
 
 
@@ -87,10 +136,11 @@ def _version() -> str:
     return __version__
 
 
-def _options_json(opts: CompileOptions, pass_names: list[str]) -> dict[str, Any]:
+def _options_json(opts: CompileOptions, pass_names: list[str], qcfg) -> dict[str, Any]:
     return {"input_shapes": {k: list(v) for k, v in opts.input_shapes.items()},
             "calib": str(opts.calib) if opts.calib else None,
-            "calib_method": opts.calib_method, "calib_pool": opts.calib_pool,
-            "calib_size": opts.calib_size, "seed": opts.seed,
+            "calib_method": qcfg.method, "calib_pool": opts.calib_pool or DEFAULT_CALIB_POOL,
+            "calib_size": qcfg.size, "seed": opts.seed, "preprocess": opts.preprocess,
             "bias_correction": opts.bias_correction, "equalization": opts.equalization,
-            "passes": pass_names, "legalize": opts.legalize}
+            "passes": pass_names, "legalize": opts.legalize,
+            "silu_compensation": opts.silu_compensation}

@@ -51,6 +51,14 @@ def parse_input_shapes(specs: tuple[str, ...] | list[str]) -> dict[str, tuple[in
     return shapes
 
 
+def parse_hw(spec: str) -> tuple[int, int]:
+    """``640x480`` → (640, 480) as (H, W); malformed specs are input errors."""
+    m = re.match(r"^(\d+)x(\d+)$", spec.strip())
+    if not m or int(m.group(1)) <= 0 or int(m.group(2)) <= 0:
+        raise LscInputError(f"size {spec!r} is malformed: expected HxW, e.g. 640x640")
+    return int(m.group(1)), int(m.group(2))
+
+
 def load_model(path: str | Path) -> tuple[onnx.ModelProto, str]:
     """Load and sanity-check the file; returns the model and the sha256 of the file bytes."""
     p = Path(path)
