@@ -33,12 +33,33 @@ def format_compile_summary(report: dict[str, Any]) -> str:
         parts.append(f"calibration: {c.get('method')} selected {c.get('size')} of "
                      f"{c.get('pool')} ({c.get('source')})")
     if "quantization" in report:
-        from lsc.calib.report_format import format_quantization
-
         parts.append(format_quantization(report["quantization"]))
     dpu = report.get("backends", {}).get("dpu")
     if dpu:
-        from lsc.backends.dpu.inspect import format_backend_summary
-
-        parts.append(format_backend_summary(dpu))
+        parts.append(format_dpu(dpu))
     return "\n".join(parts)
+
+
+def format_quantization(q: dict[str, Any]) -> str:
+    err = q.get("output_error", {})
+    bc = q.get("bias_correction") or {}
+    eq = q.get("equalization") or {}
+    line = (f"quantization: power-of-two INT8 ({q.get('fix_pos_method')}), "
+            f"{q.get('quantized_tensors')} tensors, {q.get('convs')} convs")
+    if err:
+        line += (f"; INT8 vs FP32 mean rel-L2 {err.get('int8_vs_fp32', float('nan')):.4g}"
+                 f" (before bias correction {err.get('before_bias_correction', float('nan')):.4g})")
+    line += f"; equalization {'applied' if eq.get('applied') else 'not applied'} ({eq.get('mode')})"
+    if isinstance(bc, dict) and "layers" in bc:
+        line += f"; bias correction on {len(bc['layers'])} layers"
+    return line
+
+
+def format_dpu(d: dict[str, Any]) -> str:
+    mem = d.get("memory", {})
+    lat = d.get("estimated_latency", {})
+    return (f"dpu: model.xmodel {d.get('xmodel_bytes')} B (sha256 {str(d.get('sha256'))[:12]}…), "
+            f"{d.get('instruction_count')} instructions, {d.get('dpu_layers')} layers; "
+            f"peak workspace {mem.get('peak_workspace_bytes')} B vs "
+            f"{mem.get('sum_activation_bytes')} B of activations; "
+            f"estimated latency {lat.get('latency_ms', float('nan')):.3f} ms")
