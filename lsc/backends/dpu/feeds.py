@@ -1,0 +1,85 @@
+"""Input feeds for ``lsc run`` / ``lsc diff`` from .npy, .npz, images or a folder of them.
+
+Images are read with OpenCV, converted BGR → RGB, resized to the input's H×W (bilinear),
+scaled to [0, 1] and laid out NCHW float32 (the YOLO export convention). ``.npy`` holds one
+array of the input's shape or a stack of them along a new first axis; ``.npz`` maps input
+names to arrays. Without a path, ``n`` seeded uniform [0, 1) inputs are generated.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from lsc.errors import LscInputError
+
+IMAGE_EXT = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"}
+
+
+def _image(path: Path, shape: list[int]) -> np.ndarray:
+    import cv2
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise LscInputError(f"cannot read image {path}")
+    if len(shape) != 4 or shape[1] != 3:
+        raise LscInputError(f"image input needs a 1x3xHxW model input, this one is {shape}")
+    img = cv2.resize(cv2.cvtColor(img, cv2.COLOR_BGR2RGB), (shape[3], shape[2]), interpolation=cv2.INTER_LINEAR)
+    return (img.astype(np.float32) / 255.0).transpose(2, 0, 1)[None]
+
+
+def _dtype(spec: dict):
+    return {1: np.float32, 3: np.int8, 7: np.int64, 10: np.float16, 11: np.float64}.get(spec.get("dtype", 1), np.float32)
+
+
+def _from_file(path: Path, specs: list[dict]) -> list[dict]:
+    suffix = path.suffix.lower()
+    if suffix in IMAGE_EXT:
+        if len(specs) != 1:
+            raise LscInputError("an image input needs a model with exactly one input")
+        return [{specs[0]["name"]: _image(path, specs[0]["shape"])}]
+    try:
+        data = np.load(str(path), allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise LscInputError(f"cannot read {path}: {str(exc).splitlines()[0][:100]}") from exc
+    if suffix == ".npz":
+        missing = [s["name"] for s in specs if s["name"] not in data.files]
+        if missing:
+            if len(specs) == 1 and len(data.files) == 1:
+                data = {specs[0]["name"]: data[data.files[0]]}
+            else:
+                raise LscInputError(f"{path} lacks input(s) {missing}")
+        return [{s["name"]: np.asarray(data[s["name"]]).astype(_dtype(s)) for s in specs}]
+    if len(specs) != 1:
+        raise LscInputError("a .npy input needs a model with exactly one input; use .npz")
+    spec = specs[0]
+    arr = np.asarray(data)
+    shape = list(spec["shape"])
+    if list(arr.shape) == shape:
+        return [{spec["name"]: arr.astype(_dtype(spec))}]
+    if arr.ndim == len(shape) + 1 and list(arr.shape[1:]) == shape:
+        return [{spec["name"]: a.astype(_dtype(spec))} for a in arr]
+    raise LscInputError(f"{path} has shape {list(arr.shape)}, input {spec['name']!r} needs {shape}")
+
+
+def load_inputs(path, specs: list[dict], n: int = 4, seed: int = 0) -> list[dict]:
+    if n < 1:
+        raise LscInputError("-n must be at least 1")
+    if path is None:
+        rng = np.random.default_rng(seed)
+        return [{s["name"]: rng.random(s["shape"], dtype=np.float32).astype(_dtype(s)) for s in specs}
+                for _ in range(n)]
+    path = Path(path)
+    if path.is_dir():
+        files = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_EXT | {".npy", ".npz"})
+        if not files:
+            raise LscInputError(f"{path} holds no .npy, .npz or image files")
+        feeds = []
+        for f in files:
+            feeds.extend(_from_file(f, specs))
+            if len(feeds) >= n:
+                break
+        return feeds[:n]
+    if not path.is_file():
+        raise LscInputError(f"input {path} not found")
+    return _from_file(path, specs)[:n]

@@ -1,0 +1,322 @@
+"""The lsc DPU ISA: opcodes, the one encode table, encode/decode, operand checks, listing.
+
+Every instruction is 32 bytes: eight little-endian uint32 words. Word 0 bits 0–7 hold the
+opcode and bits 8–23 the layer id (which lowered layer the instruction belongs to; the
+cycle model and ``lsc diff --per-layer`` group by it). ``FIELDS`` below is the single
+source of truth for every field's (word, lowest bit, width, signedness); docs/isa.md is
+generated from the same table's meaning and must agree with it (a test checks the table
+against the document). Bits no field covers are reserved and must be zero: ``decode``
+rejects an instruction that sets one, so a random bit flip rarely decodes silently.
+
+Operand checks (``check``) guarantee that executing the instruction touches only the
+on-chip banks and the arena regions it may touch; the loader runs them on every
+instruction and the simulator re-runs them when a hook may have modified the arena.
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass, field
+
+from lsc.errors import LscInputError
+
+INSTR_BYTES = 32
+WORDS = INSTR_BYTES // 4
+
+OPCODES: dict[str, int] = {
+    "END": 0x00, "LOAD": 0x01, "SAVE": 0x02,
+    "CONV": 0x10, "DWCONV": 0x11, "DECONV": 0x12,
+    "POOL": 0x20, "ELEW": 0x30, "UPSAMPLE": 0x40,
+}
+OPNAMES = {v: k for k, v in OPCODES.items()}
+
+BANKS = ("FMAP", "WGT", "BIAS")                 # LOAD/SAVE ``bank`` field values 0, 1, 2
+ACTS = ("none", "relu", "relu6", "leaky", "hardswish", "hardsigmoid", "hardswish_exact", "hardsigmoid_exact")
+POOL_MODES = ("max", "avg")
+ELEW_KINDS = ("add", "mul")
+ROUNDING = ("dpu", "even")                      # rnd field: 0 half toward +inf, 1 half to even
+
+_COMMON = [("op", 0, 0, 8, False), ("layer", 0, 8, 16, False)]
+_CONV = _COMMON + [
+    ("act", 0, 24, 3, False), ("rnd", 0, 27, 1, False),
+    ("in_addr", 1, 0, 20, False), ("kh", 1, 20, 6, False), ("kw", 1, 26, 6, False),
+    ("out_addr", 2, 0, 20, False), ("stride_h", 2, 20, 4, False), ("stride_w", 2, 24, 4, False),
+    ("pad_t", 2, 28, 4, False),
+    ("wgt_addr", 3, 0, 20, False), ("pad_b", 3, 20, 4, False), ("pad_l", 3, 24, 4, False),
+    ("pad_r", 3, 28, 4, False),
+    ("bias_addr", 4, 0, 16, False), ("shift_cut", 4, 16, 6, False), ("shift_bias", 4, 22, 6, True),
+    ("in_h", 5, 0, 12, False), ("in_w", 5, 12, 12, False),
+    ("in_c", 6, 0, 13, False), ("out_c", 6, 13, 13, False),
+    ("out_h", 7, 0, 12, False), ("out_w", 7, 12, 12, False), ("act_pos", 7, 24, 6, True),
+]
+_MOVE = _COMMON + [
+    ("bank", 0, 24, 2, False), ("ddr_addr", 1, 0, 32, False), ("bank_addr", 2, 0, 20, False),
+    ("count", 3, 0, 20, False), ("length", 4, 0, 20, False), ("ddr_stride", 5, 0, 24, False),
+    ("bank_stride", 6, 0, 20, False),
+]
+
+#: The one encode table: opcode name -> [(field, word, lsb, width, signed)].
+FIELDS: dict[str, list[tuple[str, int, int, int, bool]]] = {
+    "END": list(_COMMON),
+    "LOAD": _MOVE,
+    "SAVE": _MOVE,
+    "CONV": _CONV,
+    "DWCONV": _CONV,
+    "DECONV": _CONV,
+    "POOL": _COMMON + [
+        ("mode", 0, 24, 2, False), ("rnd", 0, 27, 1, False),
+        ("in_addr", 1, 0, 20, False), ("stride_h", 1, 20, 6, False), ("stride_w", 1, 26, 6, False),
+        ("out_addr", 2, 0, 20, False), ("pad_t", 2, 20, 4, False), ("pad_b", 2, 24, 4, False),
+        ("pad_l", 2, 28, 4, False),
+        ("kh", 3, 0, 9, False), ("kw", 3, 9, 9, False), ("pad_r", 3, 18, 4, False),
+        ("shift", 3, 22, 6, False),
+        ("mult", 4, 0, 16, False),
+        ("in_h", 5, 0, 12, False), ("in_w", 5, 12, 12, False),
+        ("c", 6, 0, 13, False),
+        ("out_h", 7, 0, 12, False), ("out_w", 7, 12, 12, False),
+    ],
+    "ELEW": _COMMON + [
+        ("kind", 0, 24, 2, False), ("act", 0, 26, 3, False), ("rnd", 0, 29, 1, False),
+        ("bcast", 0, 30, 1, False),
+        ("a_addr", 1, 0, 20, False), ("b_addr", 2, 0, 20, False), ("out_addr", 3, 0, 20, False),
+        ("n", 4, 0, 20, False),
+        ("shift_a", 5, 0, 5, False), ("shift_b", 5, 5, 5, False), ("shift_out", 5, 10, 7, True),
+        ("c", 6, 0, 13, False),
+    ],
+    "UPSAMPLE": _COMMON + [
+        ("in_addr", 1, 0, 20, False), ("out_addr", 2, 0, 20, False),
+        ("fh", 3, 0, 6, False), ("fw", 3, 6, 6, False),
+        ("in_h", 5, 0, 12, False), ("in_w", 5, 12, 12, False), ("c", 6, 0, 13, False),
+    ],
+}
+
+
+def _masks() -> dict[str, list[int]]:
+    out = {}
+    for name, fields in FIELDS.items():
+        used = [0] * WORDS
+        for _, w, lsb, width, _ in fields:
+            m = ((1 << width) - 1) << lsb
+            if used[w] & m:
+                raise AssertionError(f"{name}: overlapping fields in word {w}")
+            used[w] |= m
+        out[name] = used
+    return out
+
+
+USED_BITS = _masks()
+
+
+@dataclass
+class Instr:
+    """One decoded instruction: ``op`` name and its field values (``op`` field excluded)."""
+
+    op: str
+    f: dict[str, int] = field(default_factory=dict)
+
+    def __getitem__(self, key: str) -> int:
+        return self.f[key]
+
+
+def make(op: str, **fields: int) -> Instr:
+    """An instruction with every field of ``op`` present (missing ones are 0)."""
+    spec = FIELDS[op]
+    vals = {name: 0 for name, *_ in spec if name != "op"}
+    for k, v in fields.items():
+        if k not in vals:
+            raise ValueError(f"{op} has no field {k!r}")
+        vals[k] = int(v)
+    return Instr(op, vals)
+
+
+def encode(ins: Instr) -> bytes:
+    """32 bytes; raises ValueError when a value does not fit its field."""
+    words = [0] * WORDS
+    for name, w, lsb, width, signed in FIELDS[ins.op]:
+        v = OPCODES[ins.op] if name == "op" else ins.f.get(name, 0)
+        lo, hi = ((-(1 << (width - 1)), (1 << (width - 1)) - 1) if signed else (0, (1 << width) - 1))
+        if not lo <= v <= hi:
+            raise ValueError(f"{ins.op}.{name}={v} does not fit {width} bits")
+        words[w] |= (v & ((1 << width) - 1)) << lsb
+    return struct.pack("<8I", *words)
+
+
+def decode(raw: bytes, index: int = 0) -> Instr:
+    """Decode 32 bytes; LscInputError on an unknown opcode or a set reserved bit."""
+    if len(raw) != INSTR_BYTES:
+        raise LscInputError(f"instruction {index}: {len(raw)} bytes, expected {INSTR_BYTES}")
+    words = struct.unpack("<8I", raw)
+    code = words[0] & 0xFF
+    op = OPNAMES.get(code)
+    if op is None:
+        raise LscInputError(f"instruction {index}: unknown opcode 0x{code:02x}")
+    for w, used in enumerate(USED_BITS[op]):
+        if words[w] & ~used & 0xFFFFFFFF:
+            raise LscInputError(f"instruction {index} ({op}): reserved bits set in word {w}")
+    vals = {}
+    for name, w, lsb, width, signed in FIELDS[op]:
+        if name == "op":
+            continue
+        v = (words[w] >> lsb) & ((1 << width) - 1)
+        if signed and v >= 1 << (width - 1):
+            v -= 1 << width
+        vals[name] = v
+    return Instr(op, vals)
+
+
+def encode_stream(instrs: list[Instr]) -> bytes:
+    return b"".join(encode(i) for i in instrs)
+
+
+def decode_stream(raw: bytes) -> list[Instr]:
+    if len(raw) % INSTR_BYTES:
+        raise LscInputError(f"instruction stream of {len(raw)} bytes is not a multiple of {INSTR_BYTES}")
+    return [decode(raw[i:i + INSTR_BYTES], i // INSTR_BYTES) for i in range(0, len(raw), INSTR_BYTES)]
+
+
+# ----------------------------------------------------------------------------- operand checks
+
+def conv_out(size: int, k: int, s: int, p0: int, p1: int) -> int:
+    return (size + p0 + p1 - k) // s + 1
+
+
+def _bad(index: int, op: str, msg: str) -> LscInputError:
+    return LscInputError(f"instruction {index} ({op}): {msg}")
+
+
+def _span(index, op, what, addr, nbytes, limit):
+    if nbytes <= 0 or addr < 0 or addr + nbytes > limit:
+        raise _bad(index, op, f"{what} [{addr}, {addr + nbytes}) outside its bank of {limit} bytes")
+
+
+def check(ins: Instr, index: int, banks: tuple[int, int, int],
+          readable: list[tuple[int, int]], writable: list[tuple[int, int]]) -> None:
+    """Raise LscInputError unless every operand of ``ins`` stays inside its bank/region.
+
+    ``banks`` = (FMAP, WGT, BIAS) sizes in bytes; ``readable``/``writable`` are arena
+    [start, end) ranges LOAD may read and SAVE may write.
+    """
+    op, f = ins.op, ins.f
+    fmap, wgt, bias = banks
+    if op == "END":
+        return
+    if op in ("LOAD", "SAVE"):
+        if f["bank"] >= len(BANKS):
+            raise _bad(index, op, f"bank {f['bank']} does not exist")
+        limit = banks[f["bank"]]
+        cnt, ln = f["count"], f["length"]
+        if cnt == 0 or ln == 0:
+            raise _bad(index, op, "empty transfer")
+        if cnt > 1 and (f["ddr_stride"] < ln or f["bank_stride"] < ln):
+            raise _bad(index, op, "stride smaller than row length")
+        _span(index, op, "bank range", f["bank_addr"], (cnt - 1) * f["bank_stride"] + ln, limit)
+        lo, hi = f["ddr_addr"], f["ddr_addr"] + (cnt - 1) * f["ddr_stride"] + ln
+        ranges = readable if op == "LOAD" else writable
+        if not any(a <= lo and hi <= b for a, b in ranges):
+            raise _bad(index, op, f"arena range [{lo}, {hi}) outside the regions it may "
+                                  f"{'read' if op == 'LOAD' else 'write'}")
+        return
+    if op in ("CONV", "DWCONV", "DECONV"):
+        kh, kw, sh, sw = f["kh"], f["kw"], f["stride_h"], f["stride_w"]
+        ih, iw, ic, oc = f["in_h"], f["in_w"], f["in_c"], f["out_c"]
+        if min(kh, kw, sh, sw, ih, iw, ic, oc) < 1:
+            raise _bad(index, op, "zero kernel, stride or tile dimension")
+        if f["act"] >= len(ACTS):
+            raise _bad(index, op, f"unknown activation {f['act']}")
+        if op == "DECONV":
+            if (kh, kw) != (sh, sw) or any(f[p] for p in ("pad_t", "pad_b", "pad_l", "pad_r")):
+                raise _bad(index, op, "DECONV needs kernel == stride and no padding")
+            oh, ow = ih * sh, iw * sw
+        else:
+            if f["pad_t"] >= kh or f["pad_b"] >= kh or f["pad_l"] >= kw or f["pad_r"] >= kw:
+                raise _bad(index, op, "padding not below the kernel size")
+            oh = conv_out(ih, kh, sh, f["pad_t"], f["pad_b"])
+            ow = conv_out(iw, kw, sw, f["pad_l"], f["pad_r"])
+        if (oh, ow) != (f["out_h"], f["out_w"]) or oh < 1 or ow < 1:
+            raise _bad(index, op, f"output tile {f['out_h']}x{f['out_w']} does not follow from the input "
+                                  f"(expected {oh}x{ow})")
+        if op == "DWCONV" and ic != oc:
+            raise _bad(index, op, "depthwise needs in_c == out_c")
+        wbytes = oc * kh * kw * (1 if op == "DWCONV" else ic)
+        _span(index, op, "input tile", f["in_addr"], ih * iw * ic, fmap)
+        _span(index, op, "output tile", f["out_addr"], oh * ow * oc, fmap)
+        _span(index, op, "weights", f["wgt_addr"], wbytes, wgt)
+        _span(index, op, "bias", f["bias_addr"], 4 * oc, bias)
+        if f["act"] in (2, 4, 5, 6, 7) and f["shift_cut"] + f["act_pos"] < 0:
+            raise _bad(index, op, "act_pos + shift_cut must be >= 0")
+        if f["act"] in (6, 7) and f["shift_cut"] + f["act_pos"] > 28:
+            raise _bad(index, op, "exact hard-swish/sigmoid need act_pos + shift_cut <= 28")
+        if f["act"] in (4, 5) and f["act_pos"] < 0:
+            raise _bad(index, op, "hard-swish/sigmoid need act_pos >= 0")
+        return
+    if op == "POOL":
+        kh, kw, sh, sw = f["kh"], f["kw"], f["stride_h"], f["stride_w"]
+        ih, iw, c = f["in_h"], f["in_w"], f["c"]
+        if min(kh, kw, sh, sw, ih, iw, c) < 1 or f["mode"] >= len(POOL_MODES):
+            raise _bad(index, op, "zero kernel/stride/dimension or unknown mode")
+        if f["pad_t"] >= kh or f["pad_b"] >= kh or f["pad_l"] >= kw or f["pad_r"] >= kw:
+            raise _bad(index, op, "padding not below the kernel size")
+        oh = conv_out(ih, kh, sh, f["pad_t"], f["pad_b"])
+        ow = conv_out(iw, kw, sw, f["pad_l"], f["pad_r"])
+        if (oh, ow) != (f["out_h"], f["out_w"]) or oh < 1 or ow < 1:
+            raise _bad(index, op, f"output tile {f['out_h']}x{f['out_w']} does not follow from the input")
+        _span(index, op, "input tile", f["in_addr"], ih * iw * c, fmap)
+        _span(index, op, "output tile", f["out_addr"], oh * ow * c, fmap)
+        return
+    if op == "ELEW":
+        n, c = f["n"], f["c"]
+        if n < 1 or f["kind"] >= len(ELEW_KINDS) or f["act"] > 1:
+            raise _bad(index, op, "empty tile, unknown kind or activation other than none/relu")
+        if f["bcast"] and (c < 1 or n % c):
+            raise _bad(index, op, "broadcast needs n to be a multiple of c")
+        _span(index, op, "input a", f["a_addr"], n, fmap)
+        _span(index, op, "input b", f["b_addr"], c if f["bcast"] else n, fmap)
+        _span(index, op, "output", f["out_addr"], n, fmap)
+        return
+    if op == "UPSAMPLE":
+        ih, iw, c, fh, fw = f["in_h"], f["in_w"], f["c"], f["fh"], f["fw"]
+        if min(ih, iw, c, fh, fw) < 1:
+            raise _bad(index, op, "zero dimension or factor")
+        _span(index, op, "input tile", f["in_addr"], ih * iw * c, fmap)
+        _span(index, op, "output tile", f["out_addr"], ih * fh * iw * fw * c, fmap)
+        return
+    raise _bad(index, op, "no operand rule")  # unreachable: decode only yields known opcodes
+
+
+# ----------------------------------------------------------------------------- listing
+
+def asm(ins: Instr) -> str:
+    """One line of assembly for ``ins``."""
+    f, op = ins.f, ins.op
+    head = f"{op:<8} L{f.get('layer', 0):<4}"
+    if op == "END":
+        return head.rstrip()
+    if op in ("LOAD", "SAVE"):
+        arrow = "<-" if op == "LOAD" else "->"
+        return (f"{head} {BANKS[f['bank']] if f['bank'] < 3 else f['bank']}@0x{f['bank_addr']:05x} {arrow} "
+                f"ddr@0x{f['ddr_addr']:08x}  {f['count']}x{f['length']}B "
+                f"stride ddr={f['ddr_stride']} bank={f['bank_stride']}")
+    if op in ("CONV", "DWCONV", "DECONV"):
+        return (f"{head} in@0x{f['in_addr']:05x}[{f['in_h']}x{f['in_w']}x{f['in_c']}] "
+                f"k={f['kh']}x{f['kw']} s={f['stride_h']}x{f['stride_w']} "
+                f"p={f['pad_t']},{f['pad_b']},{f['pad_l']},{f['pad_r']} w@0x{f['wgt_addr']:05x} "
+                f"b@0x{f['bias_addr']:04x} -> out@0x{f['out_addr']:05x}[{f['out_h']}x{f['out_w']}x{f['out_c']}] "
+                f"cut={f['shift_cut']} sb={f['shift_bias']} act={_name(ACTS, f['act'])}"
+                f"({f['act_pos']}) rnd={_name(ROUNDING, f['rnd'])}")
+    if op == "POOL":
+        return (f"{head} {_name(POOL_MODES, f['mode'])} in@0x{f['in_addr']:05x}[{f['in_h']}x{f['in_w']}x{f['c']}] "
+                f"k={f['kh']}x{f['kw']} s={f['stride_h']}x{f['stride_w']} "
+                f"p={f['pad_t']},{f['pad_b']},{f['pad_l']},{f['pad_r']} -> out@0x{f['out_addr']:05x}"
+                f"[{f['out_h']}x{f['out_w']}x{f['c']}] mult={f['mult']} shift={f['shift']} "
+                f"rnd={_name(ROUNDING, f['rnd'])}")
+    if op == "ELEW":
+        return (f"{head} {_name(ELEW_KINDS, f['kind'])} a@0x{f['a_addr']:05x}<<{f['shift_a']} "
+                f"b@0x{f['b_addr']:05x}<<{f['shift_b']}{' bcast c=' + str(f['c']) if f['bcast'] else ''} "
+                f"-> out@0x{f['out_addr']:05x} n={f['n']} >>{f['shift_out']} act={_name(ACTS, f['act'])} "
+                f"rnd={_name(ROUNDING, f['rnd'])}")
+    return (f"{head} in@0x{f['in_addr']:05x}[{f['in_h']}x{f['in_w']}x{f['c']}] x{f['fh']}x{f['fw']} "
+            f"-> out@0x{f['out_addr']:05x}")
+
+
+def _name(names, i):
+    return names[i] if 0 <= i < len(names) else f"?{i}"

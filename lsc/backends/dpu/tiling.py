@@ -1,0 +1,263 @@
+"""DPU layers → instructions, tiled so every tile fits the on-chip banks.
+
+Preconditions: ``views`` gives every DPU tensor its root buffer, channel offset and pixel
+stride (memory_plan.concat_views); addresses inside root buffers are symbolic here and
+resolved by the memory plan.
+
+Tiling per layer (FMAP, WGT, BIAS = bank sizes):
+- conv / dwconv / deconv: output channels in chunks of ``oc_t`` whose weights fit WGT (for
+  depthwise the 32 KiB depthwise budget) and whose biases fit BIAS; inside a chunk, output
+  row bands of ``rb`` rows where ``input rows(rb) · W · ic + rb · OW · oc_t <= FMAP``
+  (input rows(rb) = (rb − 1)·stride + kernel). Bands are balanced (equal sizes but the last).
+  Order: chunk outer (weights loaded once per chunk), band inner.
+- pool / upsample: channel chunks and row bands the same way.
+- elew: runs of whole pixels, all channels; ``3 · pixels · C (+ C broadcast) <= FMAP``.
+- concat: nothing where the inputs were placed into the output's channel slices
+  (addressing); otherwise LOAD/SAVE copies in pixel runs.
+Each tile: LOAD input(s) to FMAP 0.., compute, SAVE the output tile; the output tile sits
+right after the input tile(s) in FMAP (16-byte aligned).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from lsc.backends.dpu import isa
+from lsc.backends.dpu.arch import Arch
+from lsc.backends.dpu.lowering import Layer, TensorInfo
+from lsc.errors import LscInputError
+
+
+@dataclass(frozen=True)
+class View:
+    """Where a DPU tensor's bytes are: ``root`` buffer, channel offset, pixel stride (bytes)."""
+
+    root: str
+    chan_off: int
+    stride: int
+
+
+@dataclass
+class Ref:
+    """A symbolic arena address: ``kind`` "T" (root buffer) or "P" (parameter blob)."""
+
+    kind: str
+    name: str
+    offset: int
+
+
+def _a16(n: int) -> int:
+    return (n + 15) // 16 * 16
+
+
+class Tiler:
+    def __init__(self, arch: Arch, tensors: dict[str, TensorInfo], views: dict[str, View], rounding: int):
+        self.arch = arch
+        self.T = tensors
+        self.V = views
+        self.rnd = rounding
+        self.instrs: list[isa.Instr] = []
+        self.refs: list[Ref | None] = []
+
+    # ----------------------------------------------------------------- moves
+    def _emit(self, ins: isa.Instr, ref: Ref | None = None) -> None:
+        self.instrs.append(ins)
+        self.refs.append(ref)
+
+    def move_tensor(self, op: str, lid: int, name: str, p0: int, npix: int, c0: int, nc: int, bank_addr: int):
+        """LOAD/SAVE pixels [p0, p0+npix), channels [c0, c0+nc) of tensor ``name``."""
+        v = self.V[name]
+        off = p0 * v.stride + v.chan_off + c0
+        ref = Ref("T", v.root, off)
+        if nc == v.stride:
+            self._emit(isa.make(op, layer=lid, bank=0, bank_addr=bank_addr, count=1, length=npix * nc,
+                                ddr_stride=npix * nc, bank_stride=npix * nc), ref)
+        else:
+            self._emit(isa.make(op, layer=lid, bank=0, bank_addr=bank_addr, count=npix, length=nc,
+                                ddr_stride=v.stride, bank_stride=nc), ref)
+
+    def load_param(self, lid: int, bank: int, key: str, offset: int, nbytes: int):
+        self._emit(isa.make("LOAD", layer=lid, bank=bank, bank_addr=0, count=1, length=nbytes,
+                            ddr_stride=nbytes, bank_stride=nbytes), Ref("P", key, offset))
+
+    # ----------------------------------------------------------------- layers
+    def layer(self, lid: int, L: Layer) -> None:
+        getattr(self, "_" + L.kind)(lid, L)
+
+    def _bands(self, oh: int, fits) -> list[tuple[int, int]]:
+        rb = 0
+        for r in range(1, oh + 1):
+            if fits(r):
+                rb = r
+            else:
+                break
+        if rb == 0:
+            return []
+        n = -(-oh // rb)
+        rb = -(-oh // n)
+        return [(r0, min(oh, r0 + rb)) for r0 in range(0, oh, rb)]
+
+    def _conv(self, lid: int, L: Layer) -> None:
+        self._convlike(lid, L, depthwise=False)
+
+    def _dwconv(self, lid: int, L: Layer) -> None:
+        self._convlike(lid, L, depthwise=True)
+
+    def _convlike(self, lid: int, L: Layer, depthwise: bool) -> None:
+        A = self.arch
+        x, y = self.T[L.inputs[0]], self.T[L.output]
+        p = L.p
+        kh, kw, sh, sw = p["kh"], p["kw"], p["sh"], p["sw"]
+        pt, pb, pl, pr = p["pads"]
+        per_oc = kh * kw * (1 if depthwise else x.c)
+        wbudget = A.dw_wgt_bytes if depthwise else A.wgt_bank_bytes
+        oc_t = min(y.c, wbudget // per_oc, A.bias_bank_bytes // 4)
+        if oc_t < 1:
+            raise LscInputError(f"layer {L.name!r}: weights of one output channel exceed the weight bank")
+        chunks = [(c0, min(y.c, c0 + oc_t)) for c0 in range(0, y.c, oc_t)]
+        for c0, c1 in chunks:
+            n = c1 - c0
+            ic_t = n if depthwise else x.c
+            in_c0 = c0 if depthwise else 0
+
+            def fits(r, n=n, ic_t=ic_t):
+                rows_in = min(x.h, (r - 1) * sh + kh)
+                return _a16(rows_in * x.w * ic_t) + r * y.w * n <= A.fmap_bank_bytes
+            bands = self._bands(y.h, fits)
+            if not bands:
+                raise LscInputError(f"layer {L.name!r}: one output row does not fit the feature-map bank")
+            self.load_param(lid, 1, f"{L.name}.w", c0 * per_oc, n * per_oc)
+            self.load_param(lid, 2, f"{L.name}.b", c0 * 4, n * 4)
+            for r0, r1 in bands:
+                y0, y1 = r0 * sh - pt, (r1 - 1) * sh - pt + kh
+                a, b = max(0, y0), min(x.h, y1)
+                ih = b - a
+                self.move_tensor("LOAD", lid, x.name, a * x.w, ih * x.w, in_c0, ic_t, 0)
+                out_addr = _a16(ih * x.w * ic_t)
+                oh = r1 - r0
+                self._emit(isa.make(
+                    "DWCONV" if depthwise else "CONV", layer=lid, act=p["act"], rnd=self.rnd,
+                    in_addr=0, kh=kh, kw=kw, out_addr=out_addr, stride_h=sh, stride_w=sw,
+                    pad_t=a - y0, pad_b=y1 - b, pad_l=pl, pad_r=pr, wgt_addr=0, bias_addr=0,
+                    shift_cut=p["shift_cut"], shift_bias=p["shift_bias"], in_h=ih, in_w=x.w,
+                    in_c=ic_t, out_c=n, out_h=oh, out_w=y.w, act_pos=p["act_pos"]))
+                self.move_tensor("SAVE", lid, y.name, r0 * y.w, oh * y.w, c0, n, out_addr)
+
+    def _deconv(self, lid: int, L: Layer) -> None:
+        A = self.arch
+        x, y = self.T[L.inputs[0]], self.T[L.output]
+        p = L.p
+        kh, kw = p["kh"], p["kw"]
+        per_oc = kh * kw * x.c
+        oc_t = min(y.c, A.wgt_bank_bytes // per_oc, A.bias_bank_bytes // 4)
+        if oc_t < 1:
+            raise LscInputError(f"layer {L.name!r}: weights of one output channel exceed the weight bank")
+        for c0 in range(0, y.c, oc_t):
+            n = min(y.c, c0 + oc_t) - c0
+            bands = self._bands(x.h, lambda r, n=n: _a16(r * x.w * x.c) + r * kh * y.w * n <= A.fmap_bank_bytes)
+            if not bands:
+                raise LscInputError(f"layer {L.name!r}: one input row does not fit the feature-map bank")
+            self.load_param(lid, 1, f"{L.name}.w", c0 * per_oc, n * per_oc)
+            self.load_param(lid, 2, f"{L.name}.b", c0 * 4, n * 4)
+            for r0, r1 in bands:
+                ih = r1 - r0
+                self.move_tensor("LOAD", lid, x.name, r0 * x.w, ih * x.w, 0, x.c, 0)
+                out_addr = _a16(ih * x.w * x.c)
+                self._emit(isa.make(
+                    "DECONV", layer=lid, act=p["act"], rnd=self.rnd, in_addr=0, kh=kh, kw=kw,
+                    out_addr=out_addr, stride_h=kh, stride_w=kw, wgt_addr=0, bias_addr=0,
+                    shift_cut=p["shift_cut"], shift_bias=p["shift_bias"], in_h=ih, in_w=x.w,
+                    in_c=x.c, out_c=n, out_h=ih * kh, out_w=y.w, act_pos=p["act_pos"]))
+                self.move_tensor("SAVE", lid, y.name, r0 * kh * y.w, ih * kh * y.w, c0, n, out_addr)
+
+    def _pool(self, lid: int, L: Layer) -> None:
+        A = self.arch
+        x, y = self.T[L.inputs[0]], self.T[L.output]
+        p = L.p
+        kh, kw, sh, sw = p["kh"], p["kw"], p["sh"], p["sw"]
+        pt, pb, pl, pr = p["pads"]
+        c_t = x.c
+        while c_t >= 1:
+            rows_in = min(x.h, kh)
+            if _a16(rows_in * x.w * c_t) + y.w * c_t <= A.fmap_bank_bytes:
+                break
+            c_t //= 2
+        if c_t < 1:
+            raise LscInputError(f"layer {L.name!r}: one pooling window row does not fit the feature-map bank")
+        for c0 in range(0, x.c, c_t):
+            n = min(x.c, c0 + c_t) - c0
+
+            def fits(r, n=n):
+                return _a16(min(x.h, (r - 1) * sh + kh) * x.w * n) + r * y.w * n <= A.fmap_bank_bytes
+            for r0, r1 in self._bands(y.h, fits):
+                y0, y1 = r0 * sh - pt, (r1 - 1) * sh - pt + kh
+                a, b = max(0, y0), min(x.h, y1)
+                ih = b - a
+                self.move_tensor("LOAD", lid, x.name, a * x.w, ih * x.w, c0, n, 0)
+                out_addr = _a16(ih * x.w * n)
+                self._emit(isa.make(
+                    "POOL", layer=lid, mode=p["mode"], rnd=self.rnd, in_addr=0, stride_h=sh, stride_w=sw,
+                    out_addr=out_addr, pad_t=a - y0, pad_b=y1 - b, pad_l=pl, pad_r=pr, kh=kh, kw=kw,
+                    shift=p["shift"], mult=p["mult"], in_h=ih, in_w=x.w, c=n, out_h=r1 - r0, out_w=y.w))
+                self.move_tensor("SAVE", lid, y.name, r0 * y.w, (r1 - r0) * y.w, c0, n, out_addr)
+
+    def _upsample(self, lid: int, L: Layer) -> None:
+        A = self.arch
+        x, y = self.T[L.inputs[0]], self.T[L.output]
+        fh, fw = L.p["fh"], L.p["fw"]
+        bands = self._bands(x.h, lambda r: _a16(r * x.w * x.c) + r * fh * y.w * x.c <= A.fmap_bank_bytes)
+        if not bands:
+            raise LscInputError(f"layer {L.name!r}: one row does not fit the feature-map bank")
+        for r0, r1 in bands:
+            ih = r1 - r0
+            self.move_tensor("LOAD", lid, x.name, r0 * x.w, ih * x.w, 0, x.c, 0)
+            out_addr = _a16(ih * x.w * x.c)
+            self._emit(isa.make("UPSAMPLE", layer=lid, in_addr=0, out_addr=out_addr, fh=fh, fw=fw,
+                                in_h=ih, in_w=x.w, c=x.c))
+            self.move_tensor("SAVE", lid, y.name, r0 * fh * y.w, ih * fh * y.w, 0, y.c, out_addr)
+
+    def _pixel_runs(self, npix: int, per_pix: int, extra: int = 0) -> list[tuple[int, int]]:
+        run = (self.arch.fmap_bank_bytes - extra - 64) // per_pix
+        run = min(run, (1 << 20) - 1)
+        if run < 1:
+            raise LscInputError("one pixel does not fit the feature-map bank")
+        return [(p0, min(npix, p0 + run)) for p0 in range(0, npix, run)]
+
+    def _elew(self, lid: int, L: Layer) -> None:
+        a, b, y = self.T[L.inputs[0]], self.T[L.inputs[1]], self.T[L.output]
+        p = L.p
+        c = y.c
+        bc = bool(p["bcast"])
+        for p0, p1 in self._pixel_runs(y.h * y.w, 3 * c, c if bc else 0):
+            n = (p1 - p0) * c
+            a_addr, b_addr = 0, _a16(n)
+            self.move_tensor("LOAD", lid, a.name, p0, p1 - p0, 0, c, a_addr)
+            if bc:
+                self.move_tensor("LOAD", lid, b.name, 0, 1, 0, c, b_addr)
+                out_addr = _a16(b_addr + c)
+            else:
+                self.move_tensor("LOAD", lid, b.name, p0, p1 - p0, 0, c, b_addr)
+                out_addr = _a16(b_addr + n)
+            self._emit(isa.make("ELEW", layer=lid, kind=p["kind"], act=p["act"], rnd=self.rnd, bcast=int(bc),
+                                a_addr=a_addr, b_addr=b_addr, out_addr=out_addr, n=n, shift_a=p["shift_a"],
+                                shift_b=p["shift_b"], shift_out=p["shift_out"], c=c if bc else 0))
+            self.move_tensor("SAVE", lid, y.name, p0, p1 - p0, 0, c, out_addr)
+
+    def _concat(self, lid: int, L: Layer) -> None:
+        y = self.T[L.output]
+        off = 0
+        vy = self.V[y.name]
+        for name in L.inputs:
+            t = self.T[name]
+            v = self.V[name]
+            if not (v.root == vy.root and v.chan_off == vy.chan_off + off and v.stride == vy.stride):
+                for p0, p1 in self._pixel_runs(t.h * t.w, t.c):
+                    self.move_tensor("LOAD", lid, name, p0, p1 - p0, 0, t.c, 0)
+                    self.move_tensor("SAVE", lid, y.name, p0, p1 - p0, off, t.c, 0)
+            off += t.c
+
+    def _slice(self, lid: int, L: Layer) -> None:
+        """A channel slice is a view of its input (memory_plan.concat_views); nothing to run."""
+
+    def end(self) -> None:
+        self._emit(isa.make("END"))
