@@ -25,11 +25,22 @@ def lsc(*args: str) -> None:
         sys.exit(rc)
 
 
-def main() -> None:
-    OUT.parent.mkdir(parents=True, exist_ok=True)
-    lsc("compile", str(MODEL.relative_to(ROOT)), "-o", str(OUT.relative_to(ROOT)))
-    if (OUT / "model.xmodel").exists():
-        lsc("diff", str(OUT.relative_to(ROOT)), "-n", "2")
+def main(argv: list[str] | None = None) -> None:
+    import argparse
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, default=OUT, help="compile output directory")
+    ap.add_argument("--calib-pool", type=int, default=None, help="passed to lsc compile")
+    ap.add_argument("--calib-size", type=int, default=None, help="passed to lsc compile")
+    args = ap.parse_args(argv)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    extra = []
+    if args.calib_pool:
+        extra += ["--calib-pool", str(args.calib_pool)]
+    if args.calib_size:
+        extra += ["--calib-size", str(args.calib_size)]
+    lsc("compile", str(MODEL.relative_to(ROOT)), "-o", str(args.out), *extra)
+    lsc("diff", str(args.out), "-n", "2")
 
 
 if __name__ == "__main__":

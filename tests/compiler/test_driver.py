@@ -47,6 +47,11 @@ def test_artifacts_and_report(compiled):
         assert set(p["fidelity"]) == {"output0", "output1"}
         assert 0.0 < p["fidelity"]["output0"]["cosine"] <= 1.0 + 1e-9
     assert report["partition"]["dpu_mac_fraction"] >= 0.99
+    dpu = [s for s in report["partition"]["subgraphs"] if s["device"] == "DPU"]
+    assert len(dpu) == 1
+    assert not [f for f in report["partition"]["fallbacks"] if f["position"] == "mid"]
+    assert any(f["op_type"] == "Softmax" and f["position"] == "tail"
+               for f in report["partition"]["fallbacks"])
     assert report["backends"]["dpu"]["instruction_count"] > 0
 
 
