@@ -115,3 +115,44 @@ def test_run_and_diff_commands(compiled, tmp_path, capsys):
             assert z["output1"].shape == (1, 1, 32, 16, 16)
     assert main(["diff", str(compiled), "-n", "1"]) == 0
     assert "LSB" in capsys.readouterr().out
+
+
+def test_unsupported_ops_model_compiles_runs_and_reports_mid(tmp_path, capsys):
+    import numpy as np
+
+    from tests.passes.test_partition import unsupported_model
+
+    model = tmp_path / "unsup.onnx"
+    onnx.save(unsupported_model(), str(model))
+    calib = tmp_path / "calib.npz"
+    np.savez(calib, x=np.random.default_rng(0).normal(size=(6, 8, 16, 16)).astype(np.float32))
+    out = tmp_path / "unsup.lsc"
+    assert main(["compile", str(model), "-o", str(out), "--calib", str(calib),
+                 "--calib-size", "3"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    mids = {f["node"]: f["reason"] for f in report["partition"]["fallbacks"]
+            if f["position"] == "mid"}
+    assert mids["conv17"] == "Conv kernel 17x17 exceeds 16"
+    assert mids["softmax"] == "Softmax: no DPU engine"
+    assert mids["resize15"] == "Resize scale 1.5x1.5 is not an integer upsampling factor"
+    assert "grouped" in mids and "qk" in mids
+    devices = [s["device"] for s in report["backends"]["dpu"]["subgraphs"]]
+    assert devices.count("DPU") == 5 and devices.count("CPU") == 4
+    x = tmp_path / "x.npy"
+    np.save(x, np.random.default_rng(1).normal(size=(1, 8, 16, 16)).astype(np.float32))
+    assert main(["run", str(out / "model.xmodel"), "--input", str(x)]) == 0
+    assert "c6_out" in capsys.readouterr().out
+
+
+def test_dump_after_writes_each_pass(tiny_yolo, tmp_path):
+    dump = tmp_path / "dump"
+    out = tmp_path / "d.lsc"
+    assert main(["compile", str(tiny_yolo), "-o", str(out), "--input-shape",
+                 "images=1x3x64x64", "--passes", "fold-constants,fold-batchnorm",
+                 "--dump-after", str(dump), *FAST]) == 0
+    files = sorted(p.name for p in dump.iterdir())
+    assert files == ["00_fold-constants.onnx", "01_fold-batchnorm.onnx"]
+    ops = [{n.op_type for n in onnx.load(str(dump / f)).graph.node} for f in files]
+    assert "BatchNormalization" in ops[0] and "BatchNormalization" not in ops[1]
+    report = json.loads((out / "report.json").read_text())
+    assert [p["name"] for p in report["passes"]] == ["fold-constants", "fold-batchnorm"]
