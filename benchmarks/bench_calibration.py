@@ -1,0 +1,185 @@
+"""Calibration cost: lsc.calib.quantize vs onnxruntime.quantization.quantize_static.
+
+Same model, same calibration images, same machine, each run in a fresh subprocess that
+reports its wall time and peak RSS (``ru_maxrss``), one after the other in this run:
+
+- ``ort``: quantize_static, QDQ, MinMax, per-tensor, symmetric int8 (its defaults otherwise);
+- ``lsc-matched``: lsc with the same work: K images, one statistics pass, no selection
+  scoring, no bias correction, no equalization (``--calib-method random`` over a pool of K);
+- ``lsc-default``: lsc as ``lsc compile`` runs it: AVIS over the pool, MinMSE, bias
+  correction (with its held-out guard), equalization auto, evaluation on 8 candidates.
+
+``--sizes`` repeats lsc-matched and lsc-default at several K for the flatness of peak RSS.
+Also prints the INT8-vs-FP32 output error (mean relative L2) of each quantized model on
+held-out images. Images are synthetic lunar scenes written as PNG files.
+
+    python benchmarks/bench_calibration.py --variant m --imgsz 640 --k 64 --sizes 16,64,256
+    python benchmarks/bench_calibration.py --variant n --imgsz 320 --k 32 --sizes 16,32,64   # quick
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+
+def _peak_rss_mb() -> float:
+    """This process's peak RSS. VmHWM belongs to the process image, so unlike ru_maxrss
+    (which Linux carries across exec from the forking parent) it is this child's own."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def _child(args) -> None:
+    import onnx
+
+    from lsc.calib.sources import FolderSource
+    work = Path(args.work)
+    model_path = work / "model.onnx"
+    model = onnx.load(str(model_path))
+    src = FolderSource(work / "images", model, pool=args.k)
+    t0 = time.perf_counter()
+    if args.child == "ort":
+        from onnxruntime.quantization import (CalibrationDataReader, CalibrationMethod,
+                                              QuantFormat, QuantType, quantize_static)
+
+        class Reader(CalibrationDataReader):
+            def __init__(self):
+                self.it = (f for _, f in src.iter_feeds())
+
+            def get_next(self):
+                return next(self.it, None)
+
+        out = work / f"ort_k{args.k}.onnx"
+        quantize_static(str(model_path), str(out), Reader(), quant_format=QuantFormat.QDQ,
+                        per_channel=False, activation_type=QuantType.QInt8,
+                        weight_type=QuantType.QInt8, calibrate_method=CalibrationMethod.MinMax,
+                        extra_options={"ActivationSymmetric": True, "WeightSymmetric": True})
+    else:
+        from lsc.calib.quantize import QuantConfig, quantize
+        dpu = set(json.loads((work / "dpu_nodes.json").read_text()))
+        if args.child == "lsc-matched":
+            cfg = QuantConfig(size=args.k, method="random", bias_correction=False,
+                              equalization="off", eval_samples=0)
+        else:
+            cfg = QuantConfig(size=args.k, method="avis")
+        res = quantize(model, dpu, src, cfg)
+        out = work / f"{args.child}_k{args.k}.onnx"
+        onnx.save(res.model, str(out))
+    seconds = time.perf_counter() - t0
+    rss_mb = _peak_rss_mb()
+    print(json.dumps({"run": args.child, "k": args.k, "seconds": round(seconds, 2),
+                      "peak_rss_mb": round(rss_mb, 1), "model": str(out)}))
+
+
+def _prepare(args, work: Path) -> None:
+    import cv2
+    import onnx
+
+    from lsc.backends.dpu.target import load_target
+    from lsc.data.lunar import LunarSource
+    from lsc.models.export import export_yolov8_seg
+    from lsc.passes.partition import dpu_nodes, partition
+
+    model_path = work / "model.onnx"
+    if not model_path.exists():
+        export_yolov8_seg(model_path, args.variant, imgsz=args.imgsz, act="hardswish",
+                          fold_bn=True, seed=0)
+    model = onnx.shape_inference.infer_shapes(onnx.load(str(model_path)))
+    (work / "dpu_nodes.json").write_text(json.dumps(sorted(dpu_nodes(partition(model, load_target())))))
+    n = max([args.k] + args.sizes) + args.held_out
+    img_dir = work / "images"
+    img_dir.mkdir(exist_ok=True)
+    held_dir = work / "held_out"
+    held_dir.mkdir(exist_ok=True)
+    if len(list(img_dir.glob("*.png"))) < n - args.held_out:
+        src = LunarSource(n, size=(args.imgsz, args.imgsz), seed=11)
+        for i in range(n):
+            d = held_dir if i >= n - args.held_out else img_dir
+            cv2.imwrite(str(d / f"{i:05d}.png"), src.image(i)[:, :, ::-1])
+
+
+def _run(work: Path, child: str, k: int) -> dict:
+    cmd = [sys.executable, __file__, "--child", child, "--k", str(k), "--work", str(work)]
+    out = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ))
+    if out.returncode:
+        raise SystemExit(f"{child} K={k} failed:\n{out.stderr[-3000:]}")
+    rec = json.loads(out.stdout.strip().splitlines()[-1])
+    print(f"  {child:12s} K={k:4d}  {rec['seconds']:8.1f} s  {rec['peak_rss_mb']:8.0f} MB", flush=True)
+    return rec
+
+
+def _errors(work: Path, records: list[dict]) -> dict:
+    import numpy as np
+    import onnx
+
+    from lsc.calib.sources import FolderSource
+    from lsc.ir.ort import make_session
+    model = onnx.load(str(work / "model.onnx"))
+    feeds = [f for _, f in FolderSource(work / "held_out", model).iter_feeds()]
+    ref = make_session(model, threads=os.cpu_count())
+    refs = [ref.run(None, f) for f in feeds]
+    errs = {}
+    for r in records:
+        sess = make_session(onnx.load(r["model"]), threads=os.cpu_count())
+        e = [float(np.linalg.norm(b - a) / np.linalg.norm(a))
+             for f, ra in zip(feeds, refs) for a, b in zip(ra, sess.run(None, f))]
+        errs[f"{r['run']}_k{r['k']}"] = round(float(np.mean(e)), 5)
+    return errs
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--variant", default="m")
+    ap.add_argument("--imgsz", type=int, default=640)
+    ap.add_argument("--k", type=int, default=64)
+    ap.add_argument("--sizes", default="16,64,256")
+    ap.add_argument("--held-out", type=int, default=4)
+    ap.add_argument("--work", default=None)
+    ap.add_argument("--child", default=None)
+    ap.add_argument("--skip-default", action="store_true", help="only the matched comparison")
+    ap.add_argument("--flat-runs", default="lsc-matched,lsc-default",
+                    help="which lsc runs repeat at every --sizes K")
+    args = ap.parse_args()
+    if args.child:
+        return _child(args)
+    args.sizes = [int(s) for s in args.sizes.split(",") if s]
+    work = Path(args.work or f"/tmp/lsc_bench_calib_{args.variant}{args.imgsz}")
+    work.mkdir(parents=True, exist_ok=True)
+    print(f"YOLOv8{args.variant}-seg at {args.imgsz}, workdir {work}, {os.cpu_count()} cores")
+    _prepare(args, work)
+    recs = [_run(work, "ort", args.k), _run(work, "lsc-matched", args.k)]
+    if not args.skip_default:
+        recs.append(_run(work, "lsc-default", args.k))
+    flat = {}
+    for child in [c for c in args.flat_runs.split(",")
+                  if c and not (args.skip_default and c == "lsc-default")]:
+        flat[child] = {}
+        for k in args.sizes:
+            r = next((r for r in recs if r["run"] == child and r["k"] == k), None) or _run(work, child, k)
+            if r not in recs:
+                recs.append(r)
+            flat[child][k] = r["peak_rss_mb"]
+    ort_r = recs[0]
+    summary = {"model": f"yolov8{args.variant}-seg@{args.imgsz}", "cores": os.cpu_count(), "k": args.k,
+               "runs": recs, "held_out_error": _errors(work, recs)}
+    for r in recs[1:]:
+        if r["k"] == args.k:
+            summary[f"{r['run']}_time_ratio"] = round(r["seconds"] / ort_r["seconds"], 3)
+            summary[f"{r['run']}_rss_ratio"] = round(r["peak_rss_mb"] / ort_r["peak_rss_mb"], 3)
+    summary["rss_flatness"] = {c: {"by_k": v, "max_over_min": round(max(v.values()) / min(v.values()), 3)}
+                               for c, v in flat.items()}
+    (work / "results.json").write_text(json.dumps(summary, indent=1))
+    print(json.dumps({k: v for k, v in summary.items() if k != "runs"}, indent=1))
+
+
+if __name__ == "__main__":
+    main()

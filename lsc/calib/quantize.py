@@ -1,0 +1,292 @@
+"""The calibration + quantization stage: select, observe, place positions, insert QDQ,
+correct biases, optionally equalize. One entry point, ``quantize``.
+
+Passes over the data (each a forward per image through ORT with optimizations off and the
+needed tensors added as graph outputs; every reduction streams, see ``observers.py``):
+1. scoring (AVIS / k-center only): every pool candidate, float model, score layers only,
+   plus the flat-frame forward for the positivity filter;
+2. statistics: every selected image, float model: |x| histograms of all quantization
+   points, per-channel means of conv outputs (for bias correction) and the AVIS score;
+3. bias correction sweeps (``bias_correction.py``): selected images, quantized model;
+4. evaluation: up to ``eval_samples`` held-out pool candidates (not selected; the selected
+   ones when the pool has no others), float vs INT8 outputs.
+With ``equalization='auto'`` and at least one equalizable pair, 2–4 run for the plain and
+the equalized model and the one with the lower INT8 error on the evaluation images is
+kept (equalization is kept only if it lowers the error by ≥ 1 %).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+import onnx
+
+from lsc.calib import avis, bias_correction, equalization, fixpos, qdq, selection
+from lsc.calib.observers import AbsHistogram, ChannelMean, ErrorMeter, spatial_variance_terms
+from lsc.calib.sources import CalibSource, content_key
+from lsc.errors import LscInputError
+from lsc.ir.ort import make_session, with_outputs
+
+log = logging.getLogger("lsc.calib")
+
+
+@dataclass
+class QuantConfig:
+    method: str = "avis"              # avis | random | kcenter
+    size: int = 64                    # K
+    seed: int = 0
+    fixpos: str = "minmse"            # minmse | nonoverflow
+    bias_correction: bool = True
+    bias_correction_sweeps: int = 2
+    equalization: str = "auto"        # auto | on | off
+    bins: int = 2048
+    eval_samples: int = 8
+    positivity_rel_tol: float = 1e-3
+    threads: int = 0                  # ORT intra-op threads; 0 = all cores
+
+    def validate(self) -> None:
+        if self.method not in selection.METHODS:
+            raise LscInputError(f"unknown --calib-method {self.method!r} "
+                                f"(known: {', '.join(selection.METHODS)})")
+        if self.fixpos not in fixpos.METHODS:
+            raise LscInputError(f"unknown fix-position method {self.fixpos!r}")
+        if self.equalization not in ("auto", "on", "off"):
+            raise LscInputError(f"equalization must be auto, on or off, got {self.equalization!r}")
+        if self.size <= 0:
+            raise LscInputError(f"--calib-size must be positive, got {self.size}")
+
+
+@dataclass
+class QuantResult:
+    model: onnx.ModelProto
+    report_sections: dict = field(default_factory=dict)
+
+
+def _with_node_keys(model: onnx.ModelProto) -> onnx.ModelProto:
+    """A copy whose node names are the partitioner's node keys (``lsc.passes.partition``):
+    the name when it is non-empty and unique, else ``<name or op_type>@<first output>``."""
+    m = onnx.ModelProto()
+    m.CopyFrom(model)
+    counts: dict[str, int] = {}
+    for n in m.graph.node:
+        counts[n.name] = counts.get(n.name, 0) + 1
+    for n in m.graph.node:
+        if not n.name or counts[n.name] > 1:
+            n.name = f"{n.name or n.op_type}@{n.output[0] if n.output else ''}"
+    return m
+
+
+def _runner(model: onnx.ModelProto, names: list[str], threads: int):
+    sess = make_session(with_outputs(model, names), threads=threads)
+    want = list(dict.fromkeys(names))
+
+    def run(feed):
+        return dict(zip(want, sess.run(want, feed)))
+    return run
+
+
+def _threads(cfg: QuantConfig) -> int:
+    return cfg.threads or os.cpu_count() or 1
+
+
+def _select(model, plan, source: CalibSource, cfg: QuantConfig, say):
+    """Pass 1 → (selected indices, keys, per-candidate rows for the report)."""
+    n = len(source)
+    if cfg.size > n:
+        raise LscInputError(f"--calib-size {cfg.size} is larger than the calibration pool "
+                            f"({n} candidates)")
+    keys: dict[int, str] = {}
+    rows: dict[int, dict] = {}
+    if cfg.method == "random":
+        for i, feed in source.iter_feeds():
+            keys[i] = content_key(feed)
+    else:
+        layers = plan.score_layers()
+        if not layers:
+            raise LscInputError(f"--calib-method {cfg.method} needs DPU convolutions to score; "
+                                "use --calib-method random")
+        run = _runner(model, layers, _threads(cfg))
+        terms = {}
+        for i, feed in source.iter_feeds():
+            keys[i] = content_key(feed)
+            sc = avis.score(run, layers, feed)
+            rows[i] = {"score": sc.score, "excess": sc.excess}
+            terms[i] = sc.terms
+    idx = sorted(keys)
+    if not idx:
+        raise LscInputError(f"no readable calibration input in {source.description} "
+                            f"({source.unreadable} unreadable)")
+    if source.unreadable:
+        say(f"calibration: skipped {source.unreadable} unreadable file(s)")
+    klist = [keys[i] for i in idx]
+    if cfg.method == "random":
+        picked = [idx[j] for j in selection.select_random(klist, cfg.size, cfg.seed)]
+    else:
+        ok = avis.eligible([rows[i]["excess"] for i in idx], cfg.positivity_rel_tol)
+        for i, e in zip(idx, ok):
+            rows[i]["eligible"] = e
+        scores = [rows[i]["score"] for i in idx]
+        if not any(ok):
+            raise LscInputError("no informative calibration input: every candidate is uniform "
+                                "or near-uniform (AVIS excess score ~ 0)")
+        if cfg.method == "avis":
+            sel = selection.select_avis(scores, ok, klist, cfg.size)
+        else:
+            sel = selection.select_kcenter([terms[i] for i in idx], scores, ok, klist, cfg.size)
+        picked = [idx[j] for j in sel]
+        if len(picked) < cfg.size:
+            say(f"calibration: only {len(picked)} of the {len(idx)} candidates pass the "
+                f"positivity filter (asked for {cfg.size})")
+    return picked, keys, rows
+
+
+def _statistics(model, plan, source, picked, cfg):
+    """Pass 2 on ``model`` → (histograms, conv output means, AVIS score per image)."""
+    convs_out = (list(dict.fromkeys(c.qpoint for c in plan.convs)) if cfg.bias_correction
+                 else [])
+    layers = plan.score_layers()
+    names = list(dict.fromkeys(plan.observed + convs_out))
+    run = _runner(model, names, _threads(cfg))
+    hists = {t: AbsHistogram(cfg.bins) for t in plan.observed}
+    means = {t: ChannelMean() for t in convs_out}
+    scores = {}
+    for i, feed in source.iter_feeds(picked):
+        outs = run(feed)
+        for t, h in hists.items():
+            h.update(outs[t])
+        for t, m in means.items():
+            m.update(outs[t])
+        if layers:
+            scores[i] = float(spatial_variance_terms([outs[t] for t in layers]).mean())
+    return hists, {t: m.mean() for t, m in means.items()}, scores
+
+
+def _error(qmodel, ref_outputs, eval_feeds, threads) -> float | None:
+    if not eval_feeds:
+        return None
+    names = list(ref_outputs[0].keys()) if ref_outputs else []
+    sess = make_session(qmodel, threads=threads)
+    meter = ErrorMeter()
+    for feed, ref in zip(eval_feeds, ref_outputs):
+        got = dict(zip(names, sess.run(names, feed)))
+        for k in names:
+            meter.update(ref[k], got[k])
+    return meter.value()
+
+
+def _variant(model, plan, source, picked, cfg, ref_outputs, eval_feeds):
+    """Passes 2-4 for one float model (plain or equalized)."""
+    hists, fp_means, scores = _statistics(model, plan, source, picked, cfg)
+    pos = qdq.resolve_positions(plan, model, hists, cfg.fixpos)
+    q0, info0 = qdq.build(model, plan, pos)
+    th = _threads(cfg)
+    err0 = _error(q0, ref_outputs, eval_feeds, th)
+    section = {"enabled": cfg.bias_correction}
+    qmodel, info, err = q0, info0, err0
+    if cfg.bias_correction and plan.convs:
+        def feeds():
+            return (f for _, f in source.iter_feeds(picked))
+        scorer = (lambda qm: _error(qm, ref_outputs, eval_feeds, th)) if eval_feeds else None
+        deltas, bc = bias_correction.correct(
+            lambda d: qdq.build(model, plan, pos, d), model, plan.convs, fp_means, feeds,
+            lambda m, names: _runner(m, names, th), cfg.bias_correction_sweeps, scorer)
+        if deltas is not None:
+            qmodel, info = qdq.build(model, plan, pos, deltas)
+            err = _error(qmodel, ref_outputs, eval_feeds, th)
+        section.update(bc)
+    return {"model": qmodel, "info": info, "positions": pos, "scores": scores,
+            "bias_correction": section, "error": err, "error_before_bc": err0,
+            "hists": {t: h.amax for t, h in hists.items()}}
+
+
+def quantize(model: onnx.ModelProto, dpu_nodes: set[str], source: CalibSource,
+             cfg: QuantConfig | None = None, log_fn: Callable[[str], None] | None = None
+             ) -> QuantResult:
+    """Calibrate on ``source`` and return the QDQ model plus the report sections
+    ``calibration`` and ``quantization`` (docs/calibration.md describes every field)."""
+    cfg = cfg or QuantConfig()
+    cfg.validate()
+    say = log_fn or log.info
+    t0 = time.perf_counter()
+    model = onnx.shape_inference.infer_shapes(_with_node_keys(model))
+    plan = qdq.plan(model, set(dpu_nodes))
+    if not plan.observed:
+        say("quantization: no DPU node, the model stays float")
+        note = {"skipped": "no DPU node to quantize"}
+        return QuantResult(model, {"calibration": {"method": cfg.method, **note},
+                                   "quantization": {"fix_pos": {}, **note}})
+    if source.kind == "synthetic":
+        say(f"calibration: no --calib given, using the built-in synthetic lunar scenes "
+            f"({len(source)} candidates)")
+    picked, keys, rows = _select(model, plan, source, cfg, say)
+    t_select = time.perf_counter() - t0
+    picked_set = set(picked)
+    rest = sorted((i for i in keys if i not in picked_set), key=lambda i: keys[i])
+    eval_idx = sorted(rest[: cfg.eval_samples] or sorted(picked, key=lambda i: keys[i])
+                      [: cfg.eval_samples])
+    eval_feeds = [f for _, f in source.iter_feeds(eval_idx)]
+    ref_sess = make_session(model, threads=_threads(cfg))
+    out_names = [o.name for o in model.graph.output]
+    ref_outputs = [dict(zip(out_names, ref_sess.run(out_names, f))) for f in eval_feeds]
+    del ref_sess
+
+    eq_stats = {"mode": cfg.equalization, "applied": False, "pairs": []}
+    pairs = equalization.find_pairs(model, plan.dpu_nodes) if cfg.equalization != "off" else []
+    if cfg.equalization == "auto" and not eval_feeds:
+        eq_stats["skipped"] = "no evaluation images (eval_samples = 0)"
+        pairs = []
+    plain = None
+    if cfg.equalization != "on" or not pairs:
+        plain = _variant(model, plan, source, picked, cfg, ref_outputs, eval_feeds)
+    chosen = plain
+    if pairs:
+        eq_model, st = equalization.equalize(model, plan.dpu_nodes)
+        eq = _variant(eq_model, plan, source, picked, cfg, ref_outputs, eval_feeds)
+        eq_stats.update(st)
+        eq_stats["output_error_with"] = eq["error"]
+        if plain is not None:
+            eq_stats["output_error_without"] = plain["error"]
+        if plain is None or eq["error"] < 0.99 * plain["error"]:
+            chosen = eq
+            eq_stats["applied"] = True
+    result = chosen
+
+    layers = plan.score_layers()
+    cand = []
+    for i in sorted(keys, key=lambda i: keys[i]):
+        row = {"id": source.ids[i], "key": keys[i][:16], "selected": i in picked_set}
+        row.update(rows.get(i, {}))
+        cand.append(row)
+    selected = []
+    for i in sorted(picked, key=lambda i: keys[i]):
+        s = rows[i]["score"] if i in rows else result["scores"].get(i)
+        selected.append({"id": source.ids[i], "key": keys[i][:16], "score": s})
+    calibration = {
+        "method": cfg.method, "source": source.info(), "pool": len(keys),
+        "size": cfg.size, "selected_count": len(picked), "seed": cfg.seed,
+        "score_layers": layers, "positivity_rel_tol": cfg.positivity_rel_tol,
+        "excluded": sum(1 for r in rows.values() if not r.get("eligible", True)),
+        "selected": selected, "candidates": cand,
+        "held_out_ids": [source.ids[i] for i in eval_idx],
+        "seconds": round(time.perf_counter() - t0, 3), "selection_seconds": round(t_select, 3),
+    }
+    info = result["info"]
+    quantization = {
+        "fix_pos_method": cfg.fixpos, "fix_pos": info["fix_pos"],
+        "adjustments": result["positions"].adjustments,
+        "bias_saturated": info["bias_saturated"],
+        "bias_correction": result["bias_correction"],
+        "equalization": eq_stats,
+        "output_error": {"metric": "mean relative L2 over model outputs, INT8 vs FP32",
+                         "int8_vs_fp32": result["error"],
+                         "before_bias_correction": result["error_before_bc"],
+                         "eval_ids": [source.ids[i] for i in eval_idx]},
+        "dpu_nodes": len(plan.dpu_nodes), "quantized_tensors": len(plan.observed),
+        "convs": len(plan.convs), "seconds": round(time.perf_counter() - t0, 3),
+    }
+    return QuantResult(result["model"], {"calibration": calibration, "quantization": quantization})
