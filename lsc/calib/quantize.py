@@ -17,6 +17,8 @@ kept (equalization is kept only if it lowers the error by ≥ 1 %).
 
 from __future__ import annotations
 
+import json
+
 import logging
 import os
 import time
@@ -48,6 +50,7 @@ class QuantConfig:
     eval_samples: int = 8
     positivity_rel_tol: float = 1e-3
     threads: int = 0                  # ORT intra-op threads; 0 = all cores
+    dpu_exact: bool = True            # rewrite to the DPU-exact reference (lsc.backends.dpu.dpu_exact)
 
     def validate(self) -> None:
         if self.method not in selection.METHODS:
@@ -289,4 +292,12 @@ def quantize(model: onnx.ModelProto, dpu_nodes: set[str], source: CalibSource,
         "dpu_nodes": len(plan.dpu_nodes), "quantized_tensors": len(plan.observed),
         "convs": len(plan.convs), "seconds": round(time.perf_counter() - t0, 3),
     }
-    return QuantResult(result["model"], {"calibration": calibration, "quantization": quantization})
+    qmodel = result["model"]
+    if cfg.dpu_exact:      # ORT then computes the DPU's own rounding / hard activations (bit-exact)
+        from lsc.backends.dpu import dpu_exact
+
+        qmodel, quantization["dpu_exact"] = dpu_exact.apply(qmodel)
+        meta = {p.key: p.value for p in qmodel.metadata_props}
+        if dpu_exact.META_KEY in meta:
+            quantization["fix_pos"] = json.loads(meta[dpu_exact.META_KEY])["fix_pos"]
+    return QuantResult(qmodel, {"calibration": calibration, "quantization": quantization})

@@ -69,7 +69,8 @@ def test_weights_int8_bias_int32_at_aligned_position(quantized):
         bpos = -int(np.log2(c[b_dq.input[1]]))
         x_dq = prod[n.input[0]]
         ipos = -int(np.log2(c[x_dq.input[1]]))
-        assert bpos == wpos + ipos
+        # DPU-exact form (QuantConfig.dpu_exact, the default): tie-free bias, odd, one finer
+        assert bpos == wpos + ipos + 1 and np.all(c[b_dq.input[0]] % 2 == 1)
         name = n.name
         assert fp[f"{name}.w"] == wpos and fp[f"{name}.b"] == bpos
 

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import onnx
 
-from lsc.backends.dpu import container, cycle_model, isa, lowering, memory_plan
+from lsc.backends.dpu import agreement, container, cycle_model, isa, lowering, memory_plan
 from lsc.backends.dpu.arch import Arch, default_arch
 from lsc.backends.dpu.simulator import Simulator
 from lsc.backends.dpu.tiling import Tiler
@@ -35,8 +35,10 @@ class DpuBackend:
 
         cfg keys: ``rounding`` "dpu" (DPU_ROUND, default) or "even" (half to even, ORT's
         QuantizeLinear); ``hardswish`` "dpu" (relu6(x+3)·2731/2^14, default) or "exact"
-        (exact /6, the reference's arithmetic); ``clock_mhz``, ``ddr_gbps``. ``partition`` (report.json's
-        ``partition``) is recorded; devices are decided from the Q/DQ structure itself.
+        (exact /6, the reference's arithmetic); ``clock_mhz``, ``ddr_gbps``. Devices are decided
+        from the Q/DQ structure itself; ``partition`` (report.json's ``partition``) is compared
+        with them (agreement.compare): the report's ``partition_agrees``, ``disagreements`` and
+        ``dpu_subgraphs`` say where the binary departs from it, with reasons.
         """
         cfg = dict(cfg or {})
         rounding = cfg.get("rounding", "dpu")
@@ -48,8 +50,9 @@ class DpuBackend:
         low = lowering.lower(quantized_model)
         layers = [la for s in low.segments for la in s.layers]
         for la in layers:
-            if hswish == "exact" and la.p.get("act") in (4, 5) and la.kind in ("conv", "deconv"):
-                if la.p["shift_cut"] + la.p["act_pos"] > 28:
+            if hswish == "exact" and la.p.get("act") in (4, 5) and la.kind in ("conv", "deconv", "act") \
+                    and not la.p.get("spelled"):
+                if la.p["shift_cut"] - min(la.p.get("shift_bias", 0), 0) + la.p["act_pos"] > 28:
                     raise LscInputError(f"layer {la.name!r}: exact hard-swish needs shift_cut + pos <= 28")
                 la.p["act"] += 2
         views = memory_plan.concat_views(low.tensors, layers)
@@ -115,6 +118,8 @@ class DpuBackend:
                        "param_bytes": len(pl.param_blob), "tensors": pl.tensors},
             "estimated_latency": est.to_json(), "rounding": rounding, "hardswish": hswish,
         }
+        if partition is not None:
+            report.update(agreement.compare(partition, low))
         return blob, report
 
     def run(self, xmodel: bytes, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:

@@ -5,7 +5,7 @@ Model (an estimate, not a measurement):
   OCP output channels per cycle, so
   ``cycles = ceil(OH·OW / PP) · ceil(IC / ICP) · ceil(OC / OCP) · KH · KW``
   (utilization = MACs / (cycles · PP · ICP · OCP) shows the waste of partial tiles).
-- DWCONV / POOL / ELEW / UPSAMPLE on the misc (ALU) engine with PP pixels × ICP channels per
+- DWCONV / POOL / ELEW / ACT / UPSAMPLE on the misc (ALU) engine with PP pixels × ICP channels per
   cycle: ``ceil(pixels / PP) · ceil(C / ICP) · taps`` (taps = KH·KW; 1 for ELEW / UPSAMPLE,
   ELEW counts the output pixels).
 - LOAD / SAVE: ``bytes / (DDR bandwidth / clock)`` cycles.
@@ -57,7 +57,7 @@ def instr_cost(ins: isa.Instr, arch: Arch, bytes_per_cycle: float) -> tuple[int,
     if op == "POOL":
         pix = f["out_h"] * f["out_w"]
         return ceil(pix / pp) * ceil(f["c"] / icp) * f["kh"] * f["kw"], 0, 0
-    if op == "ELEW":
+    if op in ("ELEW", "ACT"):
         return ceil(f["n"] / (pp * icp)), 0, 0
     if op == "UPSAMPLE":
         pix = f["in_h"] * f["in_w"] * f["fh"] * f["fw"]

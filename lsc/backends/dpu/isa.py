@@ -26,7 +26,7 @@ WORDS = INSTR_BYTES // 4
 OPCODES: dict[str, int] = {
     "END": 0x00, "LOAD": 0x01, "SAVE": 0x02,
     "CONV": 0x10, "DWCONV": 0x11, "DECONV": 0x12,
-    "POOL": 0x20, "ELEW": 0x30, "UPSAMPLE": 0x40,
+    "POOL": 0x20, "ELEW": 0x30, "UPSAMPLE": 0x40, "ACT": 0x50,
 }
 OPNAMES = {v: k for k, v in OPCODES.items()}
 
@@ -87,6 +87,11 @@ FIELDS: dict[str, list[tuple[str, int, int, int, bool]]] = {
         ("in_addr", 1, 0, 20, False), ("out_addr", 2, 0, 20, False),
         ("fh", 3, 0, 6, False), ("fw", 3, 6, 6, False),
         ("in_h", 5, 0, 12, False), ("in_w", 5, 12, 12, False), ("c", 6, 0, 13, False),
+    ],
+    "ACT": _COMMON + [
+        ("act", 0, 24, 3, False), ("rnd", 0, 27, 1, False),
+        ("in_addr", 1, 0, 20, False), ("out_addr", 2, 0, 20, False), ("n", 3, 0, 20, False),
+        ("shift_in", 4, 0, 5, False), ("shift_cut", 4, 8, 6, False), ("act_pos", 4, 16, 6, True),
     ],
 }
 
@@ -189,6 +194,16 @@ def _span(index, op, what, addr, nbytes, limit):
         raise _bad(index, op, f"{what} [{addr}, {addr + nbytes}) outside its bank of {limit} bytes")
 
 
+def _act_rules(index: int, op: str, act: int, cut: int, pos: int) -> None:
+    """Operand rules of the activation table (``cut`` = the effective rounding shift)."""
+    if act in (2, 4, 5, 6, 7) and cut + pos < 0:
+        raise _bad(index, op, "act_pos + shift_cut must be >= 0")
+    if act in (6, 7) and cut + pos > 28:
+        raise _bad(index, op, "exact hard-swish/sigmoid need act_pos + shift_cut <= 28")
+    if act in (4, 5) and pos + min(4, cut) < 0:
+        raise _bad(index, op, "hard-swish/sigmoid need act_pos + guard bits >= 0")
+
+
 def check(ins: Instr, index: int, banks: tuple[int, int, int],
           readable: list[tuple[int, int]], writable: list[tuple[int, int]]) -> None:
     """Raise LscInputError unless every operand of ``ins`` stays inside its bank/region.
@@ -242,12 +257,10 @@ def check(ins: Instr, index: int, banks: tuple[int, int, int],
         _span(index, op, "output tile", f["out_addr"], oh * ow * oc, fmap)
         _span(index, op, "weights", f["wgt_addr"], wbytes, wgt)
         _span(index, op, "bias", f["bias_addr"], 4 * oc, bias)
-        if f["act"] in (2, 4, 5, 6, 7) and f["shift_cut"] + f["act_pos"] < 0:
-            raise _bad(index, op, "act_pos + shift_cut must be >= 0")
-        if f["act"] in (6, 7) and f["shift_cut"] + f["act_pos"] > 28:
-            raise _bad(index, op, "exact hard-swish/sigmoid need act_pos + shift_cut <= 28")
-        if f["act"] in (4, 5) and f["act_pos"] < 0:
-            raise _bad(index, op, "hard-swish/sigmoid need act_pos >= 0")
+        sb, cut = f["shift_bias"], f["shift_cut"]
+        if sb < 0 and cut - sb > 16:
+            raise _bad(index, op, f"shift_bias {sb} needs shift_cut - shift_bias <= 16")
+        _act_rules(index, op, f["act"], cut - min(sb, 0), f["act_pos"])
         return
     if op == "POOL":
         kh, kw, sh, sw = f["kh"], f["kw"], f["stride_h"], f["stride_w"]
@@ -272,6 +285,15 @@ def check(ins: Instr, index: int, banks: tuple[int, int, int],
         _span(index, op, "input a", f["a_addr"], n, fmap)
         _span(index, op, "input b", f["b_addr"], c if f["bcast"] else n, fmap)
         _span(index, op, "output", f["out_addr"], n, fmap)
+        return
+    if op == "ACT":
+        if f["n"] < 1:
+            raise _bad(index, op, "empty tile")
+        if f["act"] >= len(ACTS):
+            raise _bad(index, op, f"unknown activation {f['act']}")
+        _act_rules(index, op, f["act"], f["shift_cut"], f["act_pos"])
+        _span(index, op, "input", f["in_addr"], f["n"], fmap)
+        _span(index, op, "output", f["out_addr"], f["n"], fmap)
         return
     if op == "UPSAMPLE":
         ih, iw, c, fh, fw = f["in_h"], f["in_w"], f["c"], f["fh"], f["fw"]
@@ -313,6 +335,10 @@ def asm(ins: Instr) -> str:
         return (f"{head} {_name(ELEW_KINDS, f['kind'])} a@0x{f['a_addr']:05x}<<{f['shift_a']} "
                 f"b@0x{f['b_addr']:05x}<<{f['shift_b']}{' bcast c=' + str(f['c']) if f['bcast'] else ''} "
                 f"-> out@0x{f['out_addr']:05x} n={f['n']} >>{f['shift_out']} act={_name(ACTS, f['act'])} "
+                f"rnd={_name(ROUNDING, f['rnd'])}")
+    if op == "ACT":
+        return (f"{head} {_name(ACTS, f['act'])} in@0x{f['in_addr']:05x}<<{f['shift_in']} -> "
+                f"out@0x{f['out_addr']:05x} n={f['n']} cut={f['shift_cut']} pos={f['act_pos']} "
                 f"rnd={_name(ROUNDING, f['rnd'])}")
     return (f"{head} in@0x{f['in_addr']:05x}[{f['in_h']}x{f['in_w']}x{f['c']}] x{f['fh']}x{f['fw']} "
             f"-> out@0x{f['out_addr']:05x}")

@@ -105,24 +105,37 @@ def _windows(xp: np.ndarray, kh: int, kw: int, sh: int, sw: int) -> np.ndarray:
 
 
 def _bias(acc: np.ndarray, bias: np.ndarray, shift_bias: int) -> np.ndarray:
+    """``shift_bias >= 0``: acc + (bias << shift_bias); ``< 0``: (acc << -shift_bias) + bias
+    (the bias is finer than the accumulator; the sum is at position P − shift_bias)."""
     b = bias.astype(np.int64)
-    b = b << shift_bias if shift_bias >= 0 else b >> (-shift_bias)
-    return acc + b
+    if shift_bias >= 0:
+        return acc + (b << shift_bias)
+    return (acc << (-shift_bias)) + b
+
+
+def effective_cut(shift_cut: int, shift_bias: int) -> int:
+    """The rounding shift after the bias: ``shift_cut − shift_bias`` when the bias is finer
+    (``shift_bias < 0`` moves the sum to position P − shift_bias), else ``shift_cut``."""
+    return shift_cut - min(shift_bias, 0)
 
 
 def float_acc(cols: np.ndarray, wm: np.ndarray, bias: np.ndarray, shift_bias: int) -> np.ndarray:
     """Exact ``cols @ wm + aligned bias`` as float32 where every partial sum stays below 2^24
     (K <= 1024 and K·2^14 + max|bias| <= 2^24), else as float64 (exact below 2^53)."""
     b = _bias(np.zeros(1, np.int64), bias, shift_bias)
+    up = 1 << max(0, -shift_bias)                      # (acc << -shift_bias) for a negative shift_bias
     k = cols.shape[1]
     bmax = int(np.abs(b).max()) if b.size else 0
-    if k <= EXACT_K and k * (1 << 14) + bmax <= 1 << 24:
+    if k <= EXACT_K and k * (1 << 14) * up + bmax <= 1 << 24:
         acc = cols @ wm
+        if up > 1:
+            acc *= np.float32(up)
         acc += b.astype(np.float32)
         return acc
     acc = np.zeros((cols.shape[0], wm.shape[1]), dtype=np.float64)
     for k0 in range(0, k, EXACT_K):
         acc += cols[:, k0:k0 + EXACT_K] @ wm[k0:k0 + EXACT_K]
+    acc *= float(up)
     acc += b.astype(np.float64)
     return acc
 
@@ -192,7 +205,7 @@ def conv(x, w, bias, kh, kw, sh, sw, pads, shift_bias, shift_cut, act, act_pos, 
         cols = cols.reshape(oh * ow, kh * kw * x.shape[2])
     wm = w.reshape(w.shape[0], -1).T.astype(np.float32)
     acc = float_acc(cols, wm, bias, shift_bias)
-    return requantize_float(acc, shift_cut, act, act_pos, rnd).reshape(oh, ow, w.shape[0])
+    return requantize_float(acc, effective_cut(shift_cut, shift_bias), act, act_pos, rnd).reshape(oh, ow, w.shape[0])
 
 
 def dwconv(x, w, bias, kh, kw, sh, sw, pads, shift_bias, shift_cut, act, act_pos, rnd):
@@ -206,7 +219,7 @@ def dwconv(x, w, bias, kh, kw, sh, sw, pads, shift_bias, shift_cut, act, act_pos
         for b in range(kw):
             acc += xp[a:a + sh * (oh - 1) + 1:sh, b:b + sw * (ow - 1) + 1:sw] * wi[:, a, b]
     acc = _bias(acc.astype(np.int64), bias, shift_bias)
-    return requantize(acc, shift_cut, act, act_pos, rnd)
+    return requantize(acc, effective_cut(shift_cut, shift_bias), act, act_pos, rnd)
 
 
 def deconv(x, w, bias, k_h, k_w, shift_bias, shift_cut, act, act_pos, rnd):
@@ -215,7 +228,7 @@ def deconv(x, w, bias, k_h, k_w, shift_bias, shift_cut, act, act_pos, rnd):
     oc = w.shape[0]
     wm = w.transpose(3, 1, 2, 0).reshape(ic, k_h * k_w * oc).astype(np.float32)
     acc = float_acc(x.reshape(h * wd, ic).astype(np.float32), wm, np.tile(bias, k_h * k_w), shift_bias)
-    y = requantize_float(acc, shift_cut, act, act_pos, rnd)
+    y = requantize_float(acc, effective_cut(shift_cut, shift_bias), act, act_pos, rnd)
     return y.reshape(h, wd, k_h, k_w, oc).transpose(0, 2, 1, 3, 4).reshape(h * k_h, wd * k_w, oc)
 
 
@@ -252,6 +265,11 @@ def elew(a, b, kind, shift_a, shift_b, shift_out, act, rnd, bcast_c=0):
     if act == 1:
         acc = np.maximum(acc, 0)
     return saturate8(round_shift(acc, shift_out, rnd)).reshape(-1)
+
+
+def act(a, shift_in, shift_cut, act_code, act_pos, rnd):
+    """Standalone activation (ACT): the CONV activation table on ``a << shift_in`` (int8 → int8)."""
+    return requantize(a.astype(np.int64) << shift_in, shift_cut, act_code, act_pos, rnd).reshape(-1)
 
 
 def upsample(x, fh, fw):

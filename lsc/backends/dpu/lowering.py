@@ -31,11 +31,13 @@ import numpy as np
 import onnx
 from onnx import helper, numpy_helper
 
+from lsc.backends.dpu import hard_act, kernels
 from lsc.errors import LscInputError
 from lsc.ir.graph import attr, constant_node_value, consumers, graph_output_names, initializer_map, producers, \
     topological_sort, value_dtypes, value_shapes
 
 ACT_CODES = {"none": 0, "relu": 1, "relu6": 2, "leaky": 3, "hardswish": 4, "hardsigmoid": 5}
+ACT_OF_CODE = {v: k for k, v in ACT_CODES.items()}
 
 
 @dataclass
@@ -89,7 +91,12 @@ class Lowered:
 
 
 class _Skip(Exception):
-    """A node that looks like a DPU op but cannot be lowered (message = the reason)."""
+    """A node that looks like a DPU op but cannot be lowered (message = the reason); ``node`` /
+    ``op_type`` name what to report when it is not the QuantizeLinear's producer."""
+
+    def __init__(self, msg: str, node: str | None = None, op_type: str | None = None):
+        super().__init__(msg)
+        self.node, self.op_type = node, op_type
 
 
 def _pow2_pos(scale: np.ndarray | None) -> int | None:
@@ -209,8 +216,9 @@ class _Lowerer:
             try:
                 layer = self.match(q, src)
             except _Skip as exc:
-                if src.op_type in _DPU_LIKE:
-                    self.fallbacks.append({"node": src.name, "op_type": src.op_type, "reason": str(exc)})
+                if src.op_type in _DPU_LIKE or exc.node is not None:
+                    self.fallbacks.append({"node": exc.node or src.name, "op_type": exc.op_type or src.op_type,
+                                           "reason": str(exc)})
                 continue
             self.layer_of_q[q.output[0]] = layer
 
@@ -221,6 +229,21 @@ class _Lowerer:
         G = self.G
         out = self.tensors[q.output[0]]
         act, act_nodes = "none", []
+        gp = hard_act.match_gap(q.input[0], G.prod, G.const)
+        if gp is not None:
+            try:
+                return self.spelled_gap(q, gp, out)
+            except _Skip as exc:
+                raise _Skip(str(exc), gp.nodes[0].name, "spelled GlobalAveragePool") from exc
+        sp = hard_act.match(q.input[0], G.prod, G.const)
+        if sp is not None:
+            try:
+                return self.spelled(q, sp, out)
+            except _Skip as exc:
+                raise _Skip(str(exc), sp.nodes[0].name, f"spelled {sp.kind}") from exc
+        tie = self.tie_break(src)
+        if tie is not None:
+            tie_node, src = src, tie
         main = src
         if src.op_type in ("Relu", "Clip", "LeakyRelu", "HardSwish", "HardSigmoid"):
             inner = G.prod.get(src.input[0])
@@ -230,8 +253,10 @@ class _Lowerer:
                 if inner.op_type == "Add" and act != "relu":
                     raise _Skip("eltwise add fuses ReLU only")
                 main, act_nodes = inner, [src]
+            elif src.input[0] in self.dq_src:
+                main = src
             else:
-                raise _Skip(f"standalone {src.op_type} is not lowered")
+                raise _Skip(f"standalone {src.op_type} reads {src.input[0]!r}, not a dequantized DPU tensor")
         if len(G.cons.get(q.input[0], [])) != 1 or q.input[0] in G.outputs:
             raise _Skip(f"float output {q.input[0]!r} feeds more than its QuantizeLinear")
         kind = main.op_type
@@ -248,10 +273,111 @@ class _Lowerer:
             layer = self.concat(main, out)
         elif kind in ("Split", "Slice"):
             layer = self.channel_slice(main, q.input[0], out)
+        elif kind in ("Reshape", "Flatten"):
+            layer = self.reshape(main, out)
+        elif kind in _ACT_OPS:
+            layer = self.standalone_act(main, out)
         else:
             raise _Skip(f"{kind} has no DPU lowering")
         layer.nodes = names
+        if tie is not None:
+            self.check_tie_break(tie_node, layer)
+            layer.nodes = names + [tie_node.name]
         return layer
+
+    def spelled(self, q: onnx.NodeProto, sp: hard_act.Spelled, out: TensorInfo) -> Layer:
+        """Conv / ConvTranspose (or a dequantized DPU tensor) → the spelled DPU hard-swish /
+        hard-sigmoid chain (hard_act) → Q: one layer with act 4 / 5 that always uses the DPU's
+        arithmetic and rounding (rnd 0), since that is what the reference computes."""
+        G = self.G
+        if len(G.cons.get(q.input[0], [])) != 1 or q.input[0] in G.outputs:
+            raise _Skip(f"float output {q.input[0]!r} feeds more than its QuantizeLinear")
+        if sp.o != out.pos:
+            raise _Skip(f"spelled {sp.kind} rounds to position {sp.o}, its QuantizeLinear to {out.pos}")
+        inner = G.prod.get(sp.source)
+        if sp.source in self.dq_src:
+            x = self.tensors[self.dq_src[sp.source]]
+            layer = self.standalone_act(sp.nodes[0], out, act=sp.kind, src=x)
+            cut, main_names = layer.p["shift_cut"], []
+        elif inner is not None and inner.op_type in ("Conv", "ConvTranspose") and self._single_use(sp.source):
+            layer = self.conv(inner, out, sp.kind)
+            cut, main_names = layer.p["shift_cut"] - min(layer.p["shift_bias"], 0), [inner.name]
+        else:
+            raise _Skip(f"spelled {sp.kind} after {inner.op_type if inner is not None else 'a graph input'}, "
+                        f"not a conv or a dequantized DPU tensor")
+        if sp.g != min(kernels.HS_GUARD, cut):
+            raise _Skip(f"spelled {sp.kind} keeps {sp.g} guard bits, the layer's rounding shift {cut} gives "
+                        f"{min(kernels.HS_GUARD, cut)}")
+        layer.p["tie_break"] = layer.p["spelled"] = True
+        layer.nodes = main_names + [n.name for n in sp.nodes]
+        return layer
+
+    def spelled_gap(self, q: onnx.NodeProto, gp: hard_act.SpelledPool, out: TensorInfo) -> Layer:
+        """ReduceSum → … → Q spelling the DPU's global average pool (hard_act.spell_gap): POOL avg
+        with the model's multiplier, found as the smallest shift that makes
+        ``factor · 2^(shift − ipos)`` an integer below 2^16; rnd 0 always."""
+        if len(self.G.cons.get(q.input[0], [])) != 1 or q.input[0] in self.G.outputs:
+            raise _Skip(f"float output {q.input[0]!r} feeds more than its QuantizeLinear")
+        x = self.tensors[self.act_input(gp.source)]
+        if gp.o != out.pos or (out.h, out.w, out.c) != (1, 1, x.c):
+            raise _Skip("spelled global average pool does not match its QuantizeLinear's position or shape")
+        for shift in range(0, 64):
+            m = gp.factor * 2.0 ** (shift - x.pos)
+            if m >= 1 << 16:
+                break
+            if m == int(m) and m >= 1:
+                p = {"mode": 1, "kh": x.h, "kw": x.w, "sh": 1, "sw": 1, "pads": (0, 0, 0, 0), "mult": int(m),
+                     "shift": shift, "tie_break": True, "spelled": True}
+                layer = Layer(gp.nodes[0].name, "pool", [x.name], out.name, p)
+                layer.nodes = [n.name for n in gp.nodes]
+                return layer
+        raise _Skip(f"spelled global average pool factor {gp.factor!r} is no 16-bit multiplier")
+
+    def tie_break(self, node: onnx.NodeProto) -> onnx.NodeProto | None:
+        """If ``node`` is ``Add(v, δ)`` with δ a float32 scalar initializer / Constant and ``v``
+        produced by an Add / Mul / AveragePool / GlobalAveragePool (optionally through Relu) read only
+        here, return v's producer: the quantizer's tie-break (see check_tie_break)."""
+        if node.op_type != "Add" or len(node.input) != 2:
+            return None
+        for k in (0, 1):
+            c = self.G.const(node.input[k])
+            if c is None or c.dtype != np.float32 or c.size != 1 or node.input[k] in self.dq_src:
+                continue
+            inner = self.G.prod.get(node.input[1 - k])
+            if inner is None or not self._single_use(inner.output[0]):
+                return None
+            core = inner
+            if core.op_type == "Relu":
+                core = self.G.prod.get(core.input[0])
+            if core is not None and core.op_type in ("Add", "Mul", "AveragePool", "GlobalAveragePool"):
+                return inner
+            return None
+        return None
+
+    def check_tie_break(self, node: onnx.NodeProto, layer: Layer) -> None:
+        """``Add(v, δ)`` before the QuantizeLinear with δ = 2^-(P+1), P the position of the exact
+        value ``v`` the layer rounds (eltwise add: the common input position; eltwise mul: the
+        sum of the input positions; average pool with a power-of-two window n: ipos + log2 n). For any v on the 2^-P grid, QuantizeLinear's
+        half-to-even rounding of v + δ equals DPU_ROUND (half toward +inf) of v, so the reference
+        computes the DPU's rounding exactly; the layer then always uses rnd = 0."""
+        k = 0 if self.G.const(node.input[0]) is not None else 1
+        delta = float(self.G.const(node.input[k]).reshape(()))
+        if layer.kind == "elew":
+            P = layer.p["shift_out"] + self.tensors[layer.output].pos
+        elif layer.kind == "pool" and layer.p["mode"] == 1:
+            n = layer.p["kh"] * layer.p["kw"]
+            if n & (n - 1):
+                raise _Skip(f"tie-break Add after an average pool of {n} (not a power of two) values")
+            P = self.tensors[layer.inputs[0]].pos + n.bit_length() - 1
+            if layer.p["mult"] * 2.0 ** (P - self.tensors[layer.output].pos) != 2.0 ** layer.p["shift"]:
+                raise _Skip("average pool multiplier is not exact")
+        else:
+            raise _Skip("tie-break Add after a layer that is not an eltwise op or an average pool")
+        if P - self.tensors[layer.output].pos < 1:
+            raise _Skip("tie-break Add on a layer that does not round (output not coarser than its value)")
+        if delta != 2.0 ** -(P + 1):
+            raise _Skip(f"Add of {delta!r} before the QuantizeLinear is not the tie-break 2^-{P + 1}")
+        layer.p["tie_break"] = True
 
     def act_kind(self, node: onnx.NodeProto) -> str:
         t = node.op_type
@@ -295,10 +421,13 @@ class _Lowerer:
              "act": ACT_CODES[act], "act_pos": out.pos}
         if not 0 <= p["shift_cut"] <= 63:
             raise _Skip(f"shift_cut {p['shift_cut']} outside [0, 63]")
-        if not -32 <= p["shift_bias"] <= 31:
-            raise _Skip(f"shift_bias {p['shift_bias']} outside [-32, 31]")
-        if act in ("relu6", "hardswish", "hardsigmoid") and (out.pos < 0 or out.pos > 31):
-            raise _Skip(f"{act} needs an output position in [0, 31]")
+        if not min(0, p["shift_cut"] - 16) <= p["shift_bias"] <= 15:
+            raise _Skip(f"shift_bias {p['shift_bias']} outside [min(0, shift_cut - 16), 15]")
+        cut = p["shift_cut"] - min(p["shift_bias"], 0)
+        if act == "relu6" and not 0 <= cut + out.pos <= 40:
+            raise _Skip(f"relu6 needs an accumulator position in [0, 40], got {cut + out.pos}")
+        if act in ("hardswish", "hardsigmoid") and not (0 <= out.pos + min(kernels.HS_GUARD, cut) and out.pos <= 31):
+            raise _Skip(f"{act} needs output position + guard bits >= 0 and position <= 31")
         if node.op_type == "ConvTranspose":
             if group != 1 or (kh, kw) != (sh, sw) or any(attr(node, "pads", [0] * 4)) \
                     or any(attr(node, "output_padding", [0, 0])):
@@ -321,7 +450,61 @@ class _Lowerer:
                          np.ascontiguousarray(w[:, 0]), b.astype(np.int32))
         raise _Skip(f"grouped conv with group {group}")
 
+    def standalone_act(self, node, out: TensorInfo, act: str | None = None, src: TensorInfo | None = None) -> Layer:
+        """A standalone activation on the ALU (ACT): the input shifted left by ``shift_in`` so the
+        rounding shift ``shift_cut = ipos + shift_in − opos`` is >= 0 (plus the hard-swish guard
+        bits where they fit the 5-bit shift)."""
+        x = src if src is not None else self.tensors[self.act_input(node.input[0])]
+        act = act or self.act_kind(node)
+        if (x.h, x.w, x.c) != (out.h, out.w, out.c):
+            raise _Skip("activation output shape differs from its input's")
+        shift_in = max(0, out.pos - x.pos)
+        if act in ("hardswish", "hardsigmoid"):
+            shift_in = min(31, shift_in + 4)
+            if out.pos + kernels.HS_GUARD < 0 or out.pos > 31:
+                raise _Skip(f"{act} needs output position + guard bits >= 0 and position <= 31")
+        if shift_in > 31:
+            raise _Skip("activation input shift above 31")
+        cut = x.pos + shift_in - out.pos
+        if act == "relu6" and x.pos + shift_in < 0:
+            raise _Skip("relu6 needs an input position >= 0")
+        if cut > 63:
+            raise _Skip(f"activation rounding shift {cut} above 63")
+        p = {"act": ACT_CODES[act], "shift_in": shift_in, "shift_cut": cut, "act_pos": out.pos}
+        return Layer(node.name, "act", [x.name], out.name, p)
+
+    def reshape(self, node, out: TensorInfo) -> Layer:
+        """Reshape / Flatten whose HWC byte order is unchanged (same H, W, C, or a 1×1 pixel
+        with the same channels): a view of its input, like a channel slice."""
+        x = self.tensors[self.act_input(node.input[0])]
+        if out.pos != x.pos:
+            raise _Skip(f"{node.op_type} output position differs from its input's")
+        if (x.h, x.w, x.c) != (out.h, out.w, out.c):
+            raise _Skip(f"{node.op_type} from {x.c}x{x.h}x{x.w} to {out.c}x{out.h}x{out.w} reorders the "
+                        f"HWC bytes (needs a transpose copy)")
+        return Layer(node.name, "slice", [x.name], out.name, {"offset": 0})
+
+    def const_operand(self, name: str, c: int) -> tuple[np.ndarray, int] | None:
+        """An int8 constant operand (scalar or per-channel ``(1, C, 1, 1)`` / ``(C, 1, 1)``) → the
+        ``c`` channel bytes and its position; None when ``name`` is not a dequantized constant."""
+        node = self.G.prod.get(name)
+        if node is None or node.op_type != "DequantizeLinear" or node.input[0] in self.tensors:
+            return None
+        q, pos = self.const_dq(name, np.int8)
+        if q.size == 1:
+            return np.full(c, int(q.reshape(())), np.int8), pos
+        shape = tuple(int(d) for d in q.shape)
+        if q.size == c and shape[-2:] == (1, 1) and len(shape) in (3, 4) and shape[-3] == c \
+                and all(d == 1 for d in shape[:-3]):
+            return np.ascontiguousarray(q.reshape(c)), pos
+        raise _Skip(f"constant operand of shape {list(shape)} is neither scalar nor per-channel")
+
     def elew(self, node, out: TensorInfo, act: str) -> Layer:
+        for k in (0, 1):
+            if node.input[k] not in self.dq_src:
+                cst = self.const_operand(node.input[k], out.c)
+                if cst is not None:
+                    return self.elew_const(node, self.tensors[self.act_input(node.input[1 - k])], cst, out, act)
         a = self.tensors[self.act_input(node.input[0])]
         b = self.tensors[self.act_input(node.input[1])]
         bcast = False
@@ -346,6 +529,26 @@ class _Lowerer:
         if not -64 <= p["shift_out"] <= 63:
             raise _Skip("eltwise output shift outside [-64, 63]")
         return Layer(node.name, "elew", [a.name, b.name], out.name, p)
+
+    def elew_const(self, node, a: TensorInfo, cst: tuple[np.ndarray, int], out: TensorInfo, act: str) -> Layer:
+        """Add / Mul of a DPU tensor and a scalar or per-channel int8 constant: ELEW with the
+        constant's ``c`` bytes broadcast over pixels (loaded from PARAM)."""
+        vals, bpos = cst
+        if (a.h, a.w, a.c) != (out.h, out.w, out.c):
+            raise _Skip("eltwise output shape differs from its input's")
+        if node.op_type == "Add":
+            common = max(a.pos, bpos)
+            p = {"kind": 0, "shift_a": common - a.pos, "shift_b": common - bpos,
+                 "shift_out": common - out.pos, "act": ACT_CODES[act], "bcast": True}
+            if p["shift_a"] > 31 or p["shift_b"] > 31:
+                raise _Skip("eltwise input shifts above 31")
+        else:
+            p = {"kind": 1, "shift_a": 0, "shift_b": 0, "shift_out": a.pos + bpos - out.pos,
+                 "act": ACT_CODES[act], "bcast": True}
+        if not -64 <= p["shift_out"] <= 63:
+            raise _Skip("eltwise output shift outside [-64, 63]")
+        p["const"] = True
+        return Layer(node.name, "elew", [a.name], out.name, p, weights=vals)
 
     def pool(self, node, out: TensorInfo) -> Layer:
         x = self.tensors[self.act_input(node.input[0])]
@@ -439,8 +642,9 @@ class _Lowerer:
         return Layer(node.name, "concat", [t.name for t in ins], out.name)
 
 
+_ACT_OPS = ("Relu", "Clip", "LeakyRelu", "HardSwish", "HardSigmoid")
 _DPU_LIKE = {"Conv", "ConvTranspose", "Add", "Mul", "MaxPool", "AveragePool", "GlobalAveragePool",
-             "Resize", "Concat", "Split", "Slice", "Relu", "Clip", "LeakyRelu", "HardSwish", "HardSigmoid"}
+             "Resize", "Concat", "Split", "Slice", "Reshape", "Flatten", *_ACT_OPS}
 
 
 def avg_multiplier(n: int, dpos: int) -> tuple[int, int]:
@@ -485,19 +689,21 @@ def lower(model: onnx.ModelProto) -> Lowered:
             if users and all(dev[idx[id(u)]] == "DPU" for u in users) and \
                     all(u.name in layer_node for u in users):
                 dev[i] = "DPU"
-    level: dict[int, int] = {}
-    for i, node in enumerate(G.g.node):
-        lv = 0
-        for inp in node.input:
-            p = G.prod.get(inp)
-            if p is None:
-                continue
-            j = idx[id(p)]
-            lv = max(lv, level[j] + (dev[j] != dev[i]))
-        level[i] = lv
-    groups: dict[tuple[int, int], list[int]] = {}
-    for i in range(len(G.g.node)):
-        groups.setdefault((level[i], 0 if dev[i] == "DPU" else 1), []).append(i)
+    groups = _group(G, dev, idx)
+    while True:                     # a DPU segment without a layer (only Q/DQ) runs on the CPU instead
+        empty = [members for (lv, d), members in groups.items()
+                 if d == 0 and not any(G.g.node[i].name in layer_node for i in members)]
+        if not empty:
+            break
+        for members in empty:
+            for i in members:
+                dev[i] = "CPU"
+                node = G.g.node[i]
+                if node.op_type == "QuantizeLinear":
+                    L.tensors.pop(node.output[0], None)
+                elif node.op_type == "DequantizeLinear":
+                    L.dq_src.pop(node.output[0], None)
+        groups = _group(G, dev, idx)
     segments = []
     for (lv, d), members in sorted(groups.items()):
         nodes = [G.g.node[i] for i in members]
@@ -519,6 +725,24 @@ def lower(model: onnx.ModelProto) -> Lowered:
     go = [{"name": v.name, "shape": list(G.shapes.get(v.name, ()) or ()), "dtype": int(G.dtypes.get(v.name, 1))}
           for v in G.g.output]
     return Lowered(L.tensors, segments, L.fallbacks, gi, go, opset)
+
+
+def _group(G: _Graph, dev: dict[int, str], idx: dict[int, int]) -> dict[tuple[int, int], list[int]]:
+    """(level, 0 DPU | 1 CPU) → node indices; level = max over producers of theirs, +1 across devices."""
+    level: dict[int, int] = {}
+    for i, node in enumerate(G.g.node):
+        lv = 0
+        for inp in node.input:
+            p = G.prod.get(inp)
+            if p is None:
+                continue
+            j = idx[id(p)]
+            lv = max(lv, level[j] + (dev[j] != dev[i]))
+        level[i] = lv
+    groups: dict[tuple[int, int], list[int]] = {}
+    for i in range(len(G.g.node)):
+        groups.setdefault((level[i], 0 if dev[i] == "DPU" else 1), []).append(i)
+    return groups
 
 
 def _fill_dpu(s: Segment, L: _Lowerer, seg_of: dict) -> None:

@@ -206,6 +206,9 @@ class Simulator:
             y = kernels.elew(a, b, f["kind"], f["shift_a"], f["shift_b"], f["shift_out"], f["act"], f["rnd"],
                              c if f["bcast"] else 0)
             put(f["out_addr"], y)
+        elif op == "ACT":
+            a = fm(f["in_addr"], (f["n"],))
+            put(f["out_addr"], kernels.act(a, f["shift_in"], f["shift_cut"], f["act"], f["act_pos"], f["rnd"]))
         elif op == "UPSAMPLE":
             x = fm(f["in_addr"], (f["in_h"], f["in_w"], f["c"]))
             put(f["out_addr"], kernels.upsample(x, f["fh"], f["fw"]))

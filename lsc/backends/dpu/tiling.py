@@ -11,7 +11,9 @@ Tiling per layer (FMAP, WGT, BIAS = bank sizes):
   (input rows(rb) = (rb − 1)·stride + kernel). Bands are balanced (equal sizes but the last).
   Order: chunk outer (weights loaded once per chunk), band inner.
 - pool / upsample: channel chunks and row bands the same way.
-- elew: runs of whole pixels, all channels; ``3 · pixels · C (+ C broadcast) <= FMAP``.
+- elew: runs of whole pixels, all channels; ``3 · pixels · C (+ C broadcast) <= FMAP``; a
+  constant operand (scalar / per-channel) is LOADed from PARAM into the broadcast slot.
+- act (standalone activation): runs of whole pixels; ``2 · pixels · C <= FMAP``.
 - concat: nothing where the inputs were placed into the output's channel slices
   (addressing); otherwise LOAD/SAVE copies in pixel runs.
 Each tile: LOAD input(s) to FMAP 0.., compute, SAVE the output tile; the output tile sits
@@ -76,9 +78,14 @@ class Tiler:
             self._emit(isa.make(op, layer=lid, bank=0, bank_addr=bank_addr, count=npix, length=nc,
                                 ddr_stride=v.stride, bank_stride=nc), ref)
 
-    def load_param(self, lid: int, bank: int, key: str, offset: int, nbytes: int):
-        self._emit(isa.make("LOAD", layer=lid, bank=bank, bank_addr=0, count=1, length=nbytes,
+    def load_param(self, lid: int, bank: int, key: str, offset: int, nbytes: int, bank_addr: int = 0):
+        self._emit(isa.make("LOAD", layer=lid, bank=bank, bank_addr=bank_addr, count=1, length=nbytes,
                             ddr_stride=nbytes, bank_stride=nbytes), Ref("P", key, offset))
+
+    def _rnd(self, p: dict) -> int:
+        """A layer whose quantized.onnx spells DPU_ROUND (a tie-break Add, a spelled hard
+        activation) keeps rnd 0."""
+        return 0 if p.get("tie_break") else self.rnd
 
     # ----------------------------------------------------------------- layers
     def layer(self, lid: int, L: Layer) -> None:
@@ -136,7 +143,7 @@ class Tiler:
                 out_addr = _a16(ih * x.w * ic_t)
                 oh = r1 - r0
                 self._emit(isa.make(
-                    "DWCONV" if depthwise else "CONV", layer=lid, act=p["act"], rnd=self.rnd,
+                    "DWCONV" if depthwise else "CONV", layer=lid, act=p["act"], rnd=self._rnd(p),
                     in_addr=0, kh=kh, kw=kw, out_addr=out_addr, stride_h=sh, stride_w=sw,
                     pad_t=a - y0, pad_b=y1 - b, pad_l=pl, pad_r=pr, wgt_addr=0, bias_addr=0,
                     shift_cut=p["shift_cut"], shift_bias=p["shift_bias"], in_h=ih, in_w=x.w,
@@ -164,7 +171,7 @@ class Tiler:
                 self.move_tensor("LOAD", lid, x.name, r0 * x.w, ih * x.w, 0, x.c, 0)
                 out_addr = _a16(ih * x.w * x.c)
                 self._emit(isa.make(
-                    "DECONV", layer=lid, act=p["act"], rnd=self.rnd, in_addr=0, kh=kh, kw=kw,
+                    "DECONV", layer=lid, act=p["act"], rnd=self._rnd(p), in_addr=0, kh=kh, kw=kw,
                     out_addr=out_addr, stride_h=kh, stride_w=kw, wgt_addr=0, bias_addr=0,
                     shift_cut=p["shift_cut"], shift_bias=p["shift_bias"], in_h=ih, in_w=x.w,
                     in_c=x.c, out_c=n, out_h=ih * kh, out_w=y.w, act_pos=p["act_pos"]))
@@ -196,7 +203,7 @@ class Tiler:
                 self.move_tensor("LOAD", lid, x.name, a * x.w, ih * x.w, c0, n, 0)
                 out_addr = _a16(ih * x.w * n)
                 self._emit(isa.make(
-                    "POOL", layer=lid, mode=p["mode"], rnd=self.rnd, in_addr=0, stride_h=sh, stride_w=sw,
+                    "POOL", layer=lid, mode=p["mode"], rnd=self._rnd(p), in_addr=0, stride_h=sh, stride_w=sw,
                     out_addr=out_addr, pad_t=a - y0, pad_b=y1 - b, pad_l=pl, pad_r=pr, kh=kh, kw=kw,
                     shift=p["shift"], mult=p["mult"], in_h=ih, in_w=x.w, c=n, out_h=r1 - r0, out_w=y.w))
                 self.move_tensor("SAVE", lid, y.name, r0 * y.w, (r1 - r0) * y.w, c0, n, out_addr)
@@ -224,24 +231,41 @@ class Tiler:
         return [(p0, min(npix, p0 + run)) for p0 in range(0, npix, run)]
 
     def _elew(self, lid: int, L: Layer) -> None:
-        a, b, y = self.T[L.inputs[0]], self.T[L.inputs[1]], self.T[L.output]
         p = L.p
+        const = bool(p.get("const"))
+        a, y = self.T[L.inputs[0]], self.T[L.output]
+        b = None if const else self.T[L.inputs[1]]
         c = y.c
         bc = bool(p["bcast"])
         for p0, p1 in self._pixel_runs(y.h * y.w, 3 * c, c if bc else 0):
             n = (p1 - p0) * c
             a_addr, b_addr = 0, _a16(n)
             self.move_tensor("LOAD", lid, a.name, p0, p1 - p0, 0, c, a_addr)
-            if bc:
+            if const:
+                self.load_param(lid, 0, f"{L.name}.w", 0, c, b_addr)
+                out_addr = _a16(b_addr + c)
+            elif bc:
                 self.move_tensor("LOAD", lid, b.name, 0, 1, 0, c, b_addr)
                 out_addr = _a16(b_addr + c)
             else:
                 self.move_tensor("LOAD", lid, b.name, p0, p1 - p0, 0, c, b_addr)
                 out_addr = _a16(b_addr + n)
-            self._emit(isa.make("ELEW", layer=lid, kind=p["kind"], act=p["act"], rnd=self.rnd, bcast=int(bc),
+            self._emit(isa.make("ELEW", layer=lid, kind=p["kind"], act=p["act"], rnd=self._rnd(p), bcast=int(bc),
                                 a_addr=a_addr, b_addr=b_addr, out_addr=out_addr, n=n, shift_a=p["shift_a"],
                                 shift_b=p["shift_b"], shift_out=p["shift_out"], c=c if bc else 0))
             self.move_tensor("SAVE", lid, y.name, p0, p1 - p0, 0, c, out_addr)
+
+    def _act(self, lid: int, L: Layer) -> None:
+        """Standalone activation: pixel runs of all channels, in place of a LOAD/ACT/SAVE triple."""
+        x, y = self.T[L.inputs[0]], self.T[L.output]
+        p = L.p
+        for p0, p1 in self._pixel_runs(y.h * y.w, 2 * y.c):
+            n = (p1 - p0) * y.c
+            self.move_tensor("LOAD", lid, x.name, p0, p1 - p0, 0, x.c, 0)
+            out_addr = _a16(n)
+            self._emit(isa.make("ACT", layer=lid, act=p["act"], rnd=self._rnd(p), in_addr=0, out_addr=out_addr, n=n,
+                                shift_in=p["shift_in"], shift_cut=p["shift_cut"], act_pos=p["act_pos"]))
+            self.move_tensor("SAVE", lid, y.name, p0, p1 - p0, 0, y.c, out_addr)
 
     def _concat(self, lid: int, L: Layer) -> None:
         y = self.T[L.output]
