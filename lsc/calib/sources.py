@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 import onnx
 
-from lsc.calib.preprocess import preprocess
+from lsc.data.preprocess import preprocess
 from lsc.errors import LscInputError
 
 log = logging.getLogger("lsc.calib")
@@ -249,48 +249,3 @@ def open_source(spec: str | Path | None, model: onnx.ModelProto, pool: int | Non
     if not p.exists():
         raise LscInputError(f"calibration path not found: {p}")
     raise LscInputError(f"--calib {p}: expected an image folder or a .npy/.npz file")
-
-
-def feeds_from_files(paths: list[str | Path], model: onnx.ModelProto,
-                     convention: str = "yolo") -> dict[str, np.ndarray]:
-    """``lsc run --input FILE...`` → one feed dict: .npz (arrays keyed by input name, or one
-    array for a single-input model), .npy (one file per input, in input order) or an image
-    (single image input, preprocessed by ``convention``)."""
-    inputs = model_inputs(model)
-    names = [n for n, _, _ in inputs]
-    feed: dict[str, np.ndarray] = {}
-    npy_slot = 0
-    for raw in paths:
-        p = Path(raw)
-        if not p.is_file():
-            raise LscInputError(f"input file not found: {p}")
-        suffix = p.suffix.lower()
-        if suffix in IMAGE_SUFFIXES:
-            if len(inputs) != 1:
-                raise LscInputError("an image input needs a single-input model")
-            img = cv2.imdecode(np.frombuffer(p.read_bytes(), np.uint8), cv2.IMREAD_COLOR)
-            if img is None:
-                raise LscInputError(f"cannot decode image {p}")
-            feed[names[0]] = preprocess(img, inputs[0][1], convention)
-        elif suffix in (".npy", ".npz"):
-            try:
-                loaded = np.load(p, allow_pickle=False)
-            except (ValueError, OSError) as e:
-                raise LscInputError(f"cannot read input arrays {p}: {e}") from None
-            if isinstance(loaded, np.ndarray):
-                if npy_slot >= len(names):
-                    raise LscInputError(f"more .npy inputs than model inputs ({len(names)})")
-                feed[names[npy_slot]] = loaded
-                npy_slot += 1
-            else:
-                keys = list(loaded.files)
-                if len(keys) == 1 and len(names) == 1:
-                    feed[names[0]] = loaded[keys[0]]
-                else:
-                    unknown = sorted(set(keys) - set(names))
-                    if unknown:
-                        raise LscInputError(f"{p}: arrays {unknown} are not model inputs {names}")
-                    feed.update({k: loaded[k] for k in keys})
-        else:
-            raise LscInputError(f"input {p}: expected .npy, .npz, .jpg or .png")
-    return feed

@@ -1,10 +1,9 @@
 import cv2
 import numpy as np
-import onnx
 import pytest
 from onnx import TensorProto, helper
 
-from lsc.calib.preprocess import letterbox, preprocess
+from lsc.data.preprocess import letterbox, preprocess
 from lsc.calib.quantize import QuantConfig, quantize
 from lsc.calib.sources import ArraySource, FolderSource, SyntheticSource, open_source
 from lsc.errors import LscInputError
@@ -124,20 +123,3 @@ def test_synthetic_default_source():
     assert res.report_sections["calibration"]["source"]["kind"] == "synthetic"
     with pytest.raises(LscInputError, match="1x3xHxW"):
         SyntheticSource(_model(c=1), 2)
-
-
-def test_feeds_from_files(tmp_path):
-    from lsc.calib.sources import feeds_from_files
-    m = _model()
-    x = textured(1)
-    np.save(tmp_path / "x.npy", x)
-    np.savez(tmp_path / "x.npz", images=x)
-    cv2.imwrite(str(tmp_path / "x.png"), np.zeros((10, 20, 3), np.uint8))
-    assert np.array_equal(feeds_from_files([tmp_path / "x.npy"], m)["images"], x)
-    assert np.array_equal(feeds_from_files([tmp_path / "x.npz"], m)["images"], x)
-    assert feeds_from_files([tmp_path / "x.png"], m)["images"].shape == (1, 3, 32, 32)
-    with pytest.raises(LscInputError, match="not found"):
-        feeds_from_files([tmp_path / "nope.npy"], m)
-    np.savez(tmp_path / "bad.npz", other=x, more=x)
-    with pytest.raises(LscInputError, match="not model inputs"):
-        feeds_from_files([tmp_path / "bad.npz"], m)

@@ -1,9 +1,11 @@
 """Input feeds for ``lsc run`` / ``lsc diff`` from .npy, .npz, images or a folder of them.
 
-Images are read with OpenCV, converted BGR → RGB, resized to the input's H×W (bilinear),
-scaled to [0, 1] and laid out NCHW float32 (the YOLO export convention). ``.npy`` holds one
+Images are read with OpenCV and preprocessed as calibration does by default
+(``lsc.data.preprocess``, ``yolo``: letterbox to H×W, BGR → RGB, /255, NCHW float32). ``.npy`` holds one
 array of the input's shape or a stack of them along a new first axis; ``.npz`` maps input
-names to arrays. Without a path, ``n`` seeded uniform [0, 1) inputs are generated.
+names to arrays. Without a path, a single 1x3xHxW float input (H, W >= 16) gets ``n`` held-out synthetic
+lunar scenes (``lsc.data.lunar``, seed ``HELD_OUT_SEED + seed``, disjoint from the default
+calibration frames of seed 0); any other model gets ``n`` seeded uniform [0, 1) inputs.
 """
 
 from __future__ import annotations
@@ -14,18 +16,21 @@ import numpy as np
 
 from lsc.errors import LscInputError
 
+HELD_OUT_SEED = 1000
 IMAGE_EXT = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"}
 
 
 def _image(path: Path, shape: list[int]) -> np.ndarray:
+    """An image file → a (1, C, H, W) feed with the calibration's default ``yolo``
+    preprocessing (letterbox, BGR→RGB, /255), so run/diff see what calibration saw."""
     import cv2
+
+    from lsc.data.preprocess import preprocess
+
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         raise LscInputError(f"cannot read image {path}")
-    if len(shape) != 4 or shape[1] != 3:
-        raise LscInputError(f"image input needs a 1x3xHxW model input, this one is {shape}")
-    img = cv2.resize(cv2.cvtColor(img, cv2.COLOR_BGR2RGB), (shape[3], shape[2]), interpolation=cv2.INTER_LINEAR)
-    return (img.astype(np.float32) / 255.0).transpose(2, 0, 1)[None]
+    return preprocess(img, tuple(int(d) for d in shape), "yolo")
 
 
 def _dtype(spec: dict):
@@ -66,6 +71,14 @@ def load_inputs(path, specs: list[dict], n: int = 4, seed: int = 0) -> list[dict
     if n < 1:
         raise LscInputError("-n must be at least 1")
     if path is None:
+        shape = list(specs[0]["shape"]) if len(specs) == 1 else []
+        if (len(shape) == 4 and shape[:2] == [1, 3] and min(shape[2:]) >= 16
+                and _dtype(specs[0]) == np.float32):
+            from lsc.data.lunar import LunarSource
+
+            lunar = LunarSource(n, size=(shape[2], shape[3]), seed=HELD_OUT_SEED + seed,
+                                input_name=specs[0]["name"])
+            return list(lunar.feeds(n))
         rng = np.random.default_rng(seed)
         return [{s["name"]: rng.random(s["shape"], dtype=np.float32).astype(_dtype(s)) for s in specs}
                 for _ in range(n)]

@@ -96,7 +96,7 @@ def test_run_xmodel_from_path_and_errors(out_dir, tmp_path):
 def test_load_inputs_formats(tmp_path):
     import cv2
     specs = [{"name": "x", "shape": [1, 3, 8, 8], "dtype": 1}]
-    img = np.zeros((20, 30, 3), np.uint8)
+    img = np.zeros((24, 24, 3), np.uint8)  # square: the letterbox adds no padding
     img[..., 2] = 255                                        # red in BGR
     cv2.imwrite(str(tmp_path / "a.png"), img)
     (f,) = load_inputs(tmp_path / "a.png", specs)
