@@ -24,6 +24,7 @@ import onnx
 
 from lsc.data.preprocess import preprocess
 from lsc.errors import LscInputError
+from lsc.ir.graph import real_inputs
 
 log = logging.getLogger("lsc.calib")
 
@@ -44,15 +45,7 @@ def content_key(feed: dict[str, np.ndarray]) -> str:
 
 def model_inputs(model: onnx.ModelProto) -> list[tuple[str, tuple, int]]:
     """(name, shape, onnx elem type) of the real inputs (initializers excluded)."""
-    inits = {t.name for t in model.graph.initializer}
-    out = []
-    for vi in model.graph.input:
-        if vi.name in inits:
-            continue
-        t = vi.type.tensor_type
-        shape = tuple(d.dim_value if d.HasField("dim_value") else None for d in t.shape.dim)
-        out.append((vi.name, shape, t.elem_type))
-    return out
+    return real_inputs(model)
 
 
 class CalibSource:

@@ -159,6 +159,20 @@ def _outer_refs(g: onnx.GraphProto) -> Iterable[str]:
                 yield inp
 
 
+def real_inputs(model: onnx.ModelProto) -> list[tuple[str, tuple, int]]:
+    """(name, shape, onnx elem type) of the graph inputs that are not initializers; unknown
+    or symbolic dims are None."""
+    inits = {t.name for t in model.graph.initializer}
+    out = []
+    for vi in model.graph.input:
+        if vi.name in inits:
+            continue
+        t = vi.type.tensor_type
+        shape = tuple(d.dim_value if d.HasField("dim_value") else None for d in t.shape.dim)
+        out.append((vi.name, shape, t.elem_type))
+    return out
+
+
 def value_shapes(model: onnx.ModelProto) -> dict[str, tuple]:
     """Tensor name → static shape tuple (ints; a symbolic or unknown dim gives None entries).
 

@@ -110,6 +110,9 @@ class GraphView:
     def refresh(self) -> None:
         from lsc.ir import graph as g
 
+        # Holding the node wrappers keeps protobuf's Python objects (and so their ids) alive.
+        self.nodes = list(self.graph.node)
+        self.alive = {id(n) for n in self.nodes}
         self.producer = g.producers(self.graph)
         self.consumers = g.consumers(self.graph)
         self.inits = g.initializer_map(self.graph)
@@ -122,19 +125,26 @@ class GraphView:
 
 
 class RuleSetPass(Pass):
-    """A pass made of rewrite rules applied in one sweep per iteration, counting per rule."""
+    """A pass made of rewrite rules applied in one sweep per iteration, counting per rule.
+
+    ``view_class`` picks the lookups rules see; ``finish`` runs once after a sweep that
+    changed something (clean-up shared by all rules).
+    """
 
     rules: list[RewriteRule] = []
+    view_class: type["GraphView"] | None = None  # None: GraphView
+
+    def finish(self, model: onnx.ModelProto) -> None:
+        return None
 
     def run(self, model: onnx.ModelProto, ctx: PassContext) -> PassResult:
-        view = GraphView(model)
+        view = (self.view_class or GraphView)(model)
         counts = {r.name: 0 for r in self.rules}
         misses: dict[str, list[str]] = {r.name: [] for r in self.rules}
         changes = 0
         for rule in self.rules:
-            live = {id(n) for n in view.graph.node}
-            for node in list(view.graph.node):
-                if id(node) not in live:
+            for node in list(view.nodes):
+                if id(node) not in view.alive:
                     continue
                 m = rule.match(node, view)
                 if m is None:
@@ -148,7 +158,8 @@ class RuleSetPass(Pass):
                     counts[rule.name] += 1
                     changes += n
                     view.refresh()
-                    live = {id(x) for x in view.graph.node}
+        if changes:
+            self.finish(model)
         stats: dict[str, Any] = {"rules": counts}
         if ctx.debug:
             stats["near_misses"] = {k: v for k, v in misses.items() if v}

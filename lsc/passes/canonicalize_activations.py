@@ -31,7 +31,7 @@ import onnx
 from onnx import helper, numpy_helper
 
 from lsc.ir.graph import attr, constant_node_value, remove_unused_initializers, value_shapes
-from lsc.passes.base import GraphView, PassContext, PassResult, RewriteRule, RuleSetPass, register
+from lsc.passes.base import GraphView, RewriteRule, RuleSetPass, register
 
 TOL = 1e-6
 SIXTH = 1.0 / 6.0
@@ -296,43 +296,19 @@ class CanonicalizeActivations(RuleSetPass):
     max_iterations = 3
     rules = [Relu6MinMax(), HardSigmoidFromClip(), HardSwishProduct(), HardSwishFromHardSigmoid()]
 
-    def run(self, model: onnx.ModelProto, ctx: PassContext) -> PassResult:
-        """``RuleSetPass.run`` semantics (rules in order, one sweep each, per-rule counts,
-        near misses) with O(1) liveness and constant lookups instead of graph scans."""
-        view = _FastView(model)
-        counts = {r.name: 0 for r in self.rules}
-        misses: dict[str, list[str]] = {r.name: [] for r in self.rules}
-        changes = 0
-        for rule in self.rules:
-            for node in list(view.graph.node):
-                if id(node) not in view.alive:
-                    continue
-                m = rule.match(node, view)
-                if m is None:
-                    continue
-                if isinstance(m, str):
-                    if len(misses[rule.name]) < 20:
-                        misses[rule.name].append(f"{node.name or node.op_type}: {m}")
-                    continue
-                n = rule.rewrite(m, view)
-                if n:
-                    counts[rule.name] += 1
-                    changes += n
-                    view.refresh()
-        if changes:
-            _drop_orphaned_constants(model.graph)
-        stats: dict = {"rules": counts}
-        if ctx.debug:
-            stats["near_misses"] = {k: v for k, v in misses.items() if v}
-        return PassResult(model, changes, stats)
+    @property
+    def view_class(self):
+        return _FastView
+
+    def finish(self, model: onnx.ModelProto) -> None:
+        _drop_orphaned_constants(model.graph)
 
 
 class _FastView(GraphView):
-    """GraphView with a Constant-node index and a liveness set, rebuilt on ``refresh``."""
+    """GraphView with a Constant-node index and a constant-value cache, rebuilt on ``refresh``."""
 
     def refresh(self) -> None:
         super().refresh()
-        self.alive = {id(n) for n in self.graph.node}
         self.constant_nodes = {n.output[0]: n for n in self.graph.node
                                if n.op_type == "Constant" and n.output}
         self._cache: dict[str, np.ndarray | None] = {}

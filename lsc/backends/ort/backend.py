@@ -16,6 +16,7 @@ import numpy as np
 import onnx
 
 from lsc.errors import LscInputError
+from lsc.ir.graph import real_inputs
 from lsc.ir.ort import make_session
 
 _NP = {onnx.TensorProto.FLOAT: np.float32, onnx.TensorProto.FLOAT16: np.float16,
@@ -41,15 +42,7 @@ class OrtArtifact:
 
     @property
     def inputs(self) -> list[tuple[str, tuple, int]]:
-        inits = {t.name for t in self.model.graph.initializer}
-        res = []
-        for vi in self.model.graph.input:
-            if vi.name in inits:
-                continue
-            t = vi.type.tensor_type
-            dims = tuple(d.dim_value if d.HasField("dim_value") else None for d in t.shape.dim)
-            res.append((vi.name, dims, t.elem_type))
-        return res
+        return real_inputs(self.model)
 
     @property
     def output_names(self) -> list[str]:
