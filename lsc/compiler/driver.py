@@ -19,10 +19,12 @@ from lsc.compiler import report as report_io
 from lsc.compiler.config import CompileOptions
 from lsc.compiler.importer import import_model, model_summary
 from lsc.compiler.outdir import atomic_dir, check_destination
+from lsc.errors import LscInputError
 from lsc.passes.base import PassContext, PassManager, build_pipeline
 from lsc.passes.pipeline import select_passes
 
-# Defaults of the calibration stage (docs/calibration.md says why these).
+# Defaults of the calibration stage: K = 32 from a pool of max(64, 2K) candidates (AVIS needs
+# a pool to choose from; the synthetic source renders any number). docs/calibration.md.
 DEFAULT_CALIB_METHOD = "avis"
 DEFAULT_CALIB_POOL = 64
 DEFAULT_CALIB_SIZE = 32
@@ -63,8 +65,8 @@ def compile_model(opts: CompileOptions, log: Callable[[str], None] = print) -> C
     pass_names = select_passes(list(opts.passes) if opts.passes else None,
                                list(opts.skip_passes), opts.legalize)
     target = load_target(opts.target)
-    pool = opts.calib_pool or DEFAULT_CALIB_POOL
-    size = opts.calib_size or min(DEFAULT_CALIB_SIZE, pool)
+    size = opts.calib_size or min(DEFAULT_CALIB_SIZE, opts.calib_pool or DEFAULT_CALIB_SIZE)
+    synthetic_pool = opts.calib_pool or max(DEFAULT_CALIB_POOL, 2 * size)
     qcfg = QuantConfig(method=opts.calib_method or DEFAULT_CALIB_METHOD, size=size,
                        seed=opts.seed, bias_correction=opts.bias_correction,
                        equalization=opts.equalization)
@@ -79,11 +81,11 @@ def compile_model(opts: CompileOptions, log: Callable[[str], None] = print) -> C
                   "source_opset": imported.source_opset, "opset": imported.opset,
                   **model_summary(imported.model)}
 
-    source = open_source(opts.calib, imported.model, pool=pool, default_count=pool,
+    # A folder or array file offers all its inputs unless --calib-pool limits them.
+    source = open_source(opts.calib, imported.model, pool=opts.calib_pool,
+                         default_count=synthetic_pool,
                          seed=opts.seed, convention=opts.preprocess)
     if len(source) < size:
-        from lsc.errors import LscInputError
-
         raise LscInputError(f"--calib-size {size} is larger than the calibration pool "
                             f"({len(source)} usable inputs)")
     log(f"lsc: calibration source: {source.info()['description']}"
@@ -139,7 +141,7 @@ def _version() -> str:
 def _options_json(opts: CompileOptions, pass_names: list[str], qcfg) -> dict[str, Any]:
     return {"input_shapes": {k: list(v) for k, v in opts.input_shapes.items()},
             "calib": str(opts.calib) if opts.calib else None,
-            "calib_method": qcfg.method, "calib_pool": opts.calib_pool or DEFAULT_CALIB_POOL,
+            "calib_method": qcfg.method, "calib_pool": opts.calib_pool,
             "calib_size": qcfg.size, "seed": opts.seed, "preprocess": opts.preprocess,
             "bias_correction": opts.bias_correction, "equalization": opts.equalization,
             "passes": pass_names, "legalize": opts.legalize,

@@ -39,6 +39,9 @@ def _dtype(spec: dict):
 
 def _from_file(path: Path, specs: list[dict]) -> list[dict]:
     suffix = path.suffix.lower()
+    if suffix not in IMAGE_EXT | {".npy", ".npz"}:
+        raise LscInputError(f"input {path}: unsupported file type {suffix or '(none)'!r} "
+                            f"(expected an image, .npy or .npz)")
     if suffix in IMAGE_EXT:
         if len(specs) != 1:
             raise LscInputError("an image input needs a model with exactly one input")
