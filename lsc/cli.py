@@ -174,6 +174,37 @@ def inspect_cmd(xmodel, asm, as_json):
         click.echo(inspect_xmodel(xmodel, asm=asm))
 
 
+@cli.command("eval")
+@click.argument("model", type=click.Path(path_type=Path))
+@click.option("-o", "--out-dir", type=click.Path(path_type=Path), required=True,
+              help="Writes eval.json, eval.md and predictions_lowlight.png here.")
+@click.option("--test-count", type=int, default=100, show_default=True,
+              help="Images of the synthetic lunar test split.")
+@click.option("--data-seed", type=int, default=0, show_default=True,
+              help="Dataset seed of the test split (as `lsc data lunar --seed`).")
+@click.option("--calib-pool", type=int, default=None, help="Pool N of the RC/AVIS rows.")
+@click.option("--calib-size", type=int, default=None, help="Set size K of the RC/AVIS rows.")
+@click.option("--seeds", default="0,1,2,3,4", show_default=True, help="Random-calibration seeds.")
+@click.option("--methods", default="rc,rc_bc,avis,avis_bc,default", show_default=True,
+              help="Rows to compute.")
+@click.option("--backends", default="ort,dpu", show_default=True)
+@click.option("--json", "as_json", is_flag=True, help="Print eval.json instead of the table.")
+def eval_cmd(model, out_dir, test_count, data_seed, calib_pool, calib_size, seeds, methods,
+             backends, as_json):
+    """Accuracy of FP32 and INT8 calibration methods on the synthetic lunar test split."""
+    from lsc.compiler.evaluate import BACKENDS, METHODS, evaluate, format_table, parse_int_list, parse_names
+
+    result = evaluate(model, out_dir, test_count=test_count, calib_pool=calib_pool,
+                      calib_size=calib_size, random_seeds=parse_int_list(seeds, "--seeds"),
+                      methods=parse_names(methods, METHODS, "--methods"),
+                      backends=parse_names(backends, BACKENDS, "--backends"),
+                      data_seed=data_seed, log=lambda msg: click.echo(msg, err=True))
+    if as_json:
+        _emit_json(result)
+    else:
+        click.echo(format_table(result), nl=False)
+
+
 @cli.group("data")
 def data_group():
     """Datasets."""

@@ -1,0 +1,479 @@
+"""``lsc eval``: the accuracy table of INT8 calibration methods on the synthetic lunar test split.
+
+For one model, every calibration configuration is compiled with the real driver
+(``lsc.compiler.driver.compile_model``, the built-in synthetic calibration source, i.e. what
+``lsc compile`` does without ``--calib``) and the test split is run through
+
+- ``fp32_source``: the imported source model in ONNX Runtime (opsets upgraded, shapes pinned);
+- ``fp32``: ``optimized.onnx`` (the legalized float graph that gets quantized) in ORT, from
+  the first configuration compiled -- the reference for drop and recovery;
+- per INT8 configuration, ``ort`` = ``quantized.onnx`` in ORT and ``dpu`` = ``model.xmodel``
+  in the bit-exact DPU simulator.
+
+FP32 rows run on ORT only; their ``dpu`` columns repeat the ORT numbers (the float
+reference of both INT8 backends), and the JSON marks them ``"runs_on": "ort-fp32"``.
+
+Rows (``METHODS``): ``rc`` random calibration without bias correction, over ``seeds``
+(mean ± sample std, ddof=1); ``rc_bc`` the same with bias correction; ``avis`` and
+``avis_bc`` AVIS selection (seed ``seeds[0]``) without / with bias correction; ``default``
+what ``lsc compile MODEL`` does (DEFAULT_CALIB_METHOD, bias correction on, the driver's
+DEFAULT_CALIB_POOL / DEFAULT_CALIB_SIZE unless ``default_pool`` / ``default_size`` are
+given). Configurations that resolve to the same (method, pool, size, seed, bias correction)
+are compiled once and shared (the JSON lists each row's configurations).
+
+Per backend b and row r (means over the row's seeds), with m = mask mAP50-95::
+
+    drop_pct(r)  = 100 * (m_fp32 - m_r) / m_fp32
+    recovery(r)  = (m_r - m_rc) / (m_fp32 - m_rc)         (m_rc = mean over the RC seeds)
+
+``None`` where the denominator is 0 (|.| < 1e-12), e.g. an untrained model.
+
+Test split: image i is ``generate_scene(*scene_spec(data_seed, 'test', i))`` at the model's
+input size, exactly the ``test`` split of ``lsc data lunar --seed data_seed``; feeds are RGB
+/ 255 as float32 (1, 3, H, W). Post-processing: ``YoloSegPostprocessor`` with conf 0.001,
+IoU 0.7, max_det 100 (the mAP setting); metrics ``evaluate_masks`` (COCO mask mAP50-95,
+mAP50, mean matched IoU). Masks are kept bit-packed between inference and scoring (1 bit per
+pixel), so memory is about count * (max_det + objects) * H * W / 8 bytes per configuration.
+
+Outputs in ``out_dir``: ``eval.json``, ``eval.md`` (``format_table``) and
+``predictions_lowlight.png``: the darkest test frame (lowest mean pixel value) of a
+low-light regime (dark / low sun; any regime if the split has none) with its
+masks of score >= 0.25 from FP32, INT8 RC (first seed) and INT8 AVIS+BC (first backend listed).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import tempfile
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from collections.abc import Sequence
+from typing import Callable
+
+import numpy as np
+
+from lsc.errors import LscInputError
+
+METHODS = ("rc", "rc_bc", "avis", "avis_bc", "default")
+BACKENDS = ("ort", "dpu")
+LABELS = {
+    "fp32_source": "FP32 source model (ORT)",
+    "fp32": "FP32 legalized (optimized.onnx, ORT)",
+    "rc": "INT8 random calibration (RC)",
+    "rc_bc": "INT8 RC + bias correction",
+    "avis": "INT8 AVIS",
+    "avis_bc": "INT8 AVIS + bias correction",
+    "default": "INT8 lsc default",
+}
+CONF_THRES = 0.001
+IOU_THRES = 0.7
+MAX_DET = 100
+VIS_CONF = 0.25
+
+
+@dataclass(frozen=True)
+class CalibConfig:
+    """One compile: calibration method, pool N, set size K, seed, bias correction."""
+
+    method: str
+    pool: int
+    size: int
+    seed: int
+    bias_correction: bool
+
+    @property
+    def key(self) -> str:
+        return (f"{self.method}-N{self.pool}-K{self.size}-s{self.seed}"
+                f"-{'bc' if self.bias_correction else 'nobc'}")
+
+
+class _Packed:
+    """Bit-packed (n, H, W) bool masks; ``.masks`` unpacks on access (for evaluate_masks)."""
+
+    __slots__ = ("boxes", "scores", "classes", "_bits", "_shape")
+
+    def __init__(self, boxes, scores, classes, masks):
+        self.boxes = np.array(boxes, dtype=np.float32)
+        self.scores = np.array(scores, dtype=np.float32)
+        self.classes = np.array(classes, dtype=np.int64)
+        self._shape = tuple(np.shape(masks))
+        self._bits = np.packbits(np.asarray(masks, dtype=bool).reshape(-1))
+
+    def __len__(self) -> int:
+        return int(self.scores.shape[0])
+
+    @property
+    def masks(self) -> np.ndarray:
+        n = int(np.prod(self._shape))
+        return np.unpackbits(self._bits, count=n).astype(bool).reshape(self._shape)
+
+
+class _PackedGts(Sequence):
+    """Ground truth as a sequence of (masks, classes), masks unpacked per access."""
+
+    def __init__(self, items: list[_Packed]):
+        self.items = items
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __getitem__(self, i):
+        p = self.items[i]
+        return p.masks, p.classes
+
+
+def parse_int_list(text: str, what: str) -> tuple[int, ...]:
+    """'0,1,2' -> (0, 1, 2); non-negative integers, at least one."""
+    try:
+        vals = tuple(int(t) for t in str(text).split(",") if t.strip())
+    except ValueError:
+        raise LscInputError(f"{what}: expected comma-separated integers, got {text!r}") from None
+    if not vals or any(v < 0 for v in vals):
+        raise LscInputError(f"{what}: expected non-negative integers, got {text!r}")
+    return vals
+
+
+def parse_names(text: str, allowed: Sequence[str], what: str) -> tuple[str, ...]:
+    """'ort,dpu' -> ('ort', 'dpu'), each one of ``allowed``."""
+    vals = tuple(t.strip() for t in str(text).split(",") if t.strip())
+    bad = [v for v in vals if v not in allowed]
+    if not vals or bad:
+        raise LscInputError(f"{what}: choose from {', '.join(allowed)}; got {text!r}")
+    return tuple(dict.fromkeys(vals))
+
+
+def lunar_test_split(count: int, size: tuple[int, int], data_seed: int = 0):
+    """(images uint8 list, packed ground truth, scene seeds, regimes) of the test split."""
+    from lsc.data.lunar import generate_scene, scene_spec
+
+    images, gts, seeds, regimes = [], [], [], []
+    for i in range(count):
+        s, reg, params = scene_spec(data_seed, "test", i)
+        sc = generate_scene(s, size, params)
+        images.append(sc.image)
+        gts.append(_Packed(sc.boxes, np.ones(len(sc.classes)), sc.classes, sc.masks))
+        seeds.append(s)
+        regimes.append(reg)
+    return images, gts, seeds, regimes
+
+
+LOWLIGHT_REGIMES = ("dark", "low_sun")
+
+
+def lowlight_index(images: Sequence[np.ndarray], regimes: Sequence[str]) -> int:
+    """The darkest (lowest mean pixel) frame of a low-light regime, else of all frames."""
+    cand = [i for i, r in enumerate(regimes) if r in LOWLIGHT_REGIMES] or list(range(len(images)))
+    return min(cand, key=lambda i: (float(images[i].mean()), i))
+
+
+def _feed(name: str, image: np.ndarray) -> dict[str, np.ndarray]:
+    x = image.astype(np.float32) * np.float32(1.0 / 255.0)
+    return {name: np.ascontiguousarray(x.transpose(2, 0, 1)[None])}
+
+
+class _Scorer:
+    """Runs a callable feed -> outputs over the test images, post-processes, scores."""
+
+    def __init__(self, input_name: str, output_names: tuple[str, str], images, gts, keep: int):
+        self.input_name = input_name
+        self.out0, self.out1 = output_names
+        self.images = images
+        self.gts = _PackedGts(gts)
+        self.keep = keep
+        self.post = None
+
+    def _postprocessor(self, o0: np.ndarray, o1: np.ndarray):
+        from lsc.tasks.yoloseg import YoloSegPostprocessor
+
+        if self.post is None:
+            if o0.ndim != 3 or o1.ndim != 4:
+                raise LscInputError(f"not a YOLOv8-seg head: outputs {o0.shape} and {o1.shape}")
+            nm = int(o1.shape[1])
+            nc = int(o0.shape[1]) - 4 - nm
+            if nc < 1:
+                raise LscInputError(f"not a YOLOv8-seg head: {o0.shape[1]} channels for {nm} masks")
+            h, w = self.images[0].shape[:2]
+            self.post = YoloSegPostprocessor((h, w), nc, nm, proto_hw=tuple(o1.shape[2:]),
+                                             max_det=MAX_DET, conf_thres=CONF_THRES,
+                                             iou_thres=IOU_THRES, num_anchors=int(o0.shape[2]))
+        return self.post
+
+    def score(self, run: Callable[[dict], dict]) -> tuple[dict, object]:
+        """(metrics dict, detections of image ``keep``)."""
+        from lsc.tasks.yoloseg import evaluate_masks
+
+        preds, kept = [], None
+        for i, img in enumerate(self.images):
+            out = run(_feed(self.input_name, img))
+            o0, o1 = np.asarray(out[self.out0]), np.asarray(out[self.out1])
+            det = self._postprocessor(o0, o1)(o0, o1)
+            preds.append(_Packed(det.boxes, det.scores, det.classes, det.masks))
+            if i == self.keep:
+                kept = det.copy()
+        m = evaluate_masks(self.gts, preds)
+        return {"map50_95": m.map50_95, "map50": m.map50, "mean_iou": m.mean_iou,
+                "num_pred": m.num_pred, "num_matched": m.num_matched}, kept
+
+
+def plan(methods: Sequence[str], seeds: Sequence[int], pool: int, size: int,
+         default_pool: int, default_size: int) -> dict[str, list[CalibConfig]]:
+    """Row name -> the configurations it averages over."""
+    from lsc.compiler.driver import DEFAULT_CALIB_METHOD
+
+    rows = {}
+    for name in methods:
+        if name == "rc":
+            rows[name] = [CalibConfig("random", pool, size, s, False) for s in seeds]
+        elif name == "rc_bc":
+            rows[name] = [CalibConfig("random", pool, size, s, True) for s in seeds]
+        elif name == "avis":
+            rows[name] = [CalibConfig("avis", pool, size, seeds[0], False)]
+        elif name == "avis_bc":
+            rows[name] = [CalibConfig("avis", pool, size, seeds[0], True)]
+        elif name == "default":
+            rows[name] = [CalibConfig(DEFAULT_CALIB_METHOD, default_pool, default_size, 0, True)]
+        else:
+            raise LscInputError(f"unknown method row {name!r}; choose from {', '.join(METHODS)}")
+    return rows
+
+
+def _summarize(per_config: list[dict]) -> dict:
+    """Mean (and sample std over seeds) of each metric."""
+    out: dict = {"n": len(per_config)}
+    for k in ("map50_95", "map50", "mean_iou"):
+        v = np.array([m[k] for m in per_config], dtype=np.float64)
+        out[k] = float(v.mean())
+        out[k + "_std"] = float(v.std(ddof=1)) if v.size > 1 else 0.0
+    return out
+
+
+def _ratio(num: float, den: float):
+    return None if abs(den) < 1e-12 else float(num / den)
+
+
+def _add_drop_recovery(rows: list[dict], backends: Sequence[str]) -> None:
+    by = {r["name"]: r for r in rows}
+    for b in backends:
+        ref = by["fp32"]["backends"][b]["map50_95"]
+        rc = by["rc"]["backends"][b]["map50_95"] if "rc" in by else None
+        for r in rows:
+            e = r["backends"][b]
+            e["drop_pct"] = _ratio(100.0 * (ref - e["map50_95"]), ref)
+            e["recovery"] = None if rc is None else _ratio(e["map50_95"] - rc, ref - rc)
+
+
+def evaluate(model_path: str | Path, out_dir: str | Path, test_count: int = 100,
+             calib_pool: int | None = None, calib_size: int | None = None,
+             random_seeds: Sequence[int] = (0, 1, 2, 3, 4), methods: Sequence[str] = METHODS,
+             backends: Sequence[str] = BACKENDS, data_seed: int = 0,
+             default_pool: int | None = None, default_size: int | None = None,
+             log: Callable[[str], None] = print) -> dict:
+    """Compile every configuration, run the test split, write eval.json / eval.md / png.
+
+    ``calib_pool`` / ``calib_size`` (N, K of the RC and AVIS rows) and ``default_pool`` /
+    ``default_size`` default to the driver's DEFAULT_CALIB_POOL / DEFAULT_CALIB_SIZE.
+    Returns the eval.json content.
+    """
+    from lsc.backends.dpu.backend import Simulator, load_xmodel
+    from lsc.backends.ort.backend import OrtBackend
+    from lsc.compiler.config import CompileOptions
+    from lsc.compiler.driver import DEFAULT_CALIB_POOL, DEFAULT_CALIB_SIZE, compile_model
+    from lsc.compiler.importer import import_model
+    from lsc.ir.graph import real_inputs
+
+    t_start = time.perf_counter()
+    if isinstance(test_count, bool) or not isinstance(test_count, int) or test_count < 1:
+        raise LscInputError(f"--test-count must be a positive integer, got {test_count!r}")
+    seeds = tuple(int(s) for s in random_seeds)
+    if not seeds or any(s < 0 for s in seeds):
+        raise LscInputError(f"--seeds must be non-negative integers, got {random_seeds!r}")
+    methods = parse_names(",".join(methods), METHODS, "--methods")
+    backends = parse_names(",".join(backends), BACKENDS, "--backends")
+    pool = calib_pool or DEFAULT_CALIB_POOL
+    size = calib_size or min(DEFAULT_CALIB_SIZE, pool)
+    dpool = default_pool or DEFAULT_CALIB_POOL
+    dsize = default_size or min(DEFAULT_CALIB_SIZE, dpool)
+    for flag, n, k in (("--calib", pool, size), ("default", dpool, dsize)):
+        if n < 1 or k < 1 or k > n:
+            raise LscInputError(f"{flag} size {k} must be in [1, pool {n}]")
+    rows_plan = plan(methods, seeds, pool, size, dpool, dsize)
+
+    model_path = Path(model_path)
+    imported = import_model(model_path)
+    ins = real_inputs(imported.model)
+    if len(ins) != 1 or len(ins[0][1]) != 4 or ins[0][1][:2] != (1, 3) or None in ins[0][1]:
+        raise LscInputError(f"lsc eval needs a single static 1x3xHxW input, got {ins}")
+    input_name, (_, _, H, W) = ins[0][0], ins[0][1]
+    outs = [o.name for o in imported.model.graph.output]
+    if len(outs) < 2:
+        raise LscInputError(f"lsc eval needs YOLOv8-seg outputs (output0, output1), got {outs}")
+    out_names = ("output0", "output1") if {"output0", "output1"} <= set(outs) else tuple(outs[:2])
+
+    log(f"eval: test split, {test_count} images {H}x{W} (data seed {data_seed})")
+    images, gts, scene_seeds, regimes = lunar_test_split(test_count, (H, W), data_seed)
+    dark = lowlight_index(images, regimes)
+    scorer = _Scorer(input_name, out_names, images, gts, keep=dark)
+    ort = OrtBackend(threads=1)
+    seconds: dict[str, float] = {}
+    kept: dict[str, object] = {}
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+
+    def timed(label, fn):
+        t0 = time.perf_counter()
+        r = fn()
+        seconds[label] = round(time.perf_counter() - t0, 3)
+        return r
+
+    src_art = ort.compile(imported.model)
+    fp32_src, kept["fp32_source"] = timed(
+        "run:fp32_source", lambda: scorer.score(lambda f: ort.run(src_art, f)))
+
+    unique: dict[str, CalibConfig] = {}
+    for cfgs in rows_plan.values():
+        for c in cfgs:
+            unique.setdefault(c.key, c)
+    results: dict[str, dict[str, dict]] = {}
+    fp32 = None
+    opt_sha: dict[str, str] = {}
+    with tempfile.TemporaryDirectory(prefix=".eval-", dir=out_dir) as work:
+        for j, (key, c) in enumerate(unique.items()):
+            log(f"eval: [{j + 1}/{len(unique)}] compile {key}")
+            res = timed(f"compile:{key}", lambda: compile_model(CompileOptions(
+                model=model_path, out_dir=Path(work) / key, calib_method=c.method,
+                calib_pool=c.pool, calib_size=c.size, seed=c.seed,
+                bias_correction=c.bias_correction), log=lambda _m: None))
+            if fp32 is None:
+                opt = ort.compile(res.out_dir / "optimized.onnx")
+                fp32, kept["fp32"] = timed("run:fp32", lambda: scorer.score(lambda f: ort.run(opt, f)))
+                fp32_from = key
+            results[key] = {}
+            opt_sha[key] = hashlib.sha256((res.out_dir / "optimized.onnx").read_bytes()).hexdigest()
+            if "ort" in backends:
+                q = ort.compile(res.out_dir / "quantized.onnx")
+                results[key]["ort"], kept[f"{key}:ort"] = timed(
+                    f"run:ort:{key}", lambda: scorer.score(lambda f: ort.run(q, f)))
+            if "dpu" in backends:
+                sim = Simulator(load_xmodel(res.out_dir / "model.xmodel"))
+                results[key]["dpu"], kept[f"{key}:dpu"] = timed(
+                    f"run:dpu:{key}", lambda: scorer.score(sim.run))
+            log("eval:   " + ", ".join(f"{b} mAP50-95 {results[key][b]['map50_95']:.4f}"
+                                      for b in backends))
+
+    rows = [{"name": n, "label": LABELS[n], "runs_on": "ort-fp32", "configs": [],
+             "backends": {b: {**_summarize([m]), "per_config": [m]} for b in backends}}
+            for n, m in (("fp32_source", fp32_src), ("fp32", fp32))]
+    for name, cfgs in rows_plan.items():
+        rows.append({"name": name, "label": LABELS[name], "runs_on": "int8",
+                     "configs": [asdict(c) | {"key": c.key} for c in cfgs],
+                     "backends": {b: {**_summarize([results[c.key][b] for c in cfgs]),
+                                      "per_config": [results[c.key][b] for c in cfgs]}
+                                  for b in backends}})
+    _add_drop_recovery(rows, backends)
+    for r in rows:
+        keys = [c["key"] for c in r["configs"]]
+        r["same_configs_as"] = [o["name"] for o in rows
+                                if o is not r and keys and [c["key"] for c in o["configs"]] == keys]
+
+    result = {
+        "schema_version": 1,
+        "model": str(model_path), "model_sha256": imported.sha256, "input_hw": [H, W],
+        "test": {"split": "test", "data_seed": data_seed, "count": test_count,
+                 "scene_seeds": scene_seeds, "regimes": regimes, "lowlight_index": dark},
+        "calibration": {"source": "lsc.data.lunar synthetic (lsc compile without --calib)",
+                        "pool": pool, "size": size, "seeds": list(seeds),
+                        "default": {"pool": dpool, "size": dsize}},
+        "postprocess": {"conf_thres": CONF_THRES, "iou_thres": IOU_THRES, "max_det": MAX_DET},
+        "backends": list(backends), "fp32_from": fp32_from,
+        "optimized_sha256": opt_sha, "optimized_variants": len(set(opt_sha.values())),
+        "rows": rows,
+        "recovery": "(mAP_method - mAP_RC) / (mAP_FP32 - mAP_RC), mask mAP50-95, "
+                    "FP32 = the legalized optimized.onnx",
+    }
+    figure = out_dir / "predictions_lowlight.png"
+    panels = [("input", None), (LABELS["fp32"], kept["fp32"])]
+    b0 = backends[0]
+    if "rc" in rows_plan:
+        panels.append((f"{LABELS['rc']} seed {seeds[0]} ({b0})", kept[f"{rows_plan['rc'][0].key}:{b0}"]))
+    if "avis_bc" in rows_plan:
+        panels.append((f"{LABELS['avis_bc']} ({b0})", kept[f"{rows_plan['avis_bc'][0].key}:{b0}"]))
+    plot_predictions(images[dark], panels, figure,
+                     f"test image {dark} (regime {regimes[dark]}, mean pixel "
+                     f"{images[dark].mean():.1f}), masks with score >= {VIS_CONF}")
+    result["figure"] = str(figure)
+    seconds["total"] = round(time.perf_counter() - t_start, 3)
+    result["seconds"] = seconds
+    (out_dir / "eval.json").write_text(json.dumps(result, indent=1, sort_keys=False) + "\n")
+    (out_dir / "eval.md").write_text(format_table(result))
+    log(f"eval: wrote {out_dir}/ (eval.json, eval.md, predictions_lowlight.png)")
+    return result
+
+
+def _fmt(v, std=None, pct=False) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "–"
+    s = f"{v:.1f}%" if pct else f"{v:.3f}"
+    if std:
+        s += f" ± {std:.3f}"
+    return s
+
+
+def format_table(result: dict) -> str:
+    """The markdown table: one line per row, per backend mAP50-95 / mAP50 / IoU / drop / recovery."""
+    cal, test = result["calibration"], result["test"]
+    bs = result["backends"]
+    lines = [f"# lsc eval: {result['model']}", "",
+             f"Test split: {test['count']} synthetic lunar images {result['input_hw'][0]}x"
+             f"{result['input_hw'][1]} (data seed {test['data_seed']}). Calibration: built-in "
+             f"synthetic pool N={cal['pool']}, K={cal['size']}, RC seeds "
+             f"{','.join(map(str, cal['seeds']))}; lsc default N={cal['default']['pool']}, "
+             f"K={cal['default']['size']}. Mask metrics, conf {result['postprocess']['conf_thres']}, "
+             f"IoU {result['postprocess']['iou_thres']}, max_det {result['postprocess']['max_det']}. "
+             f"FP32 rows run on ORT (their dpu columns repeat ORT). Recovery = "
+             f"(mAP − mAP_RC) / (mAP_FP32 − mAP_RC) on mAP50-95; ± = sample std over seeds.", ""]
+    head = "| method | n |"
+    sep = "|---|---|"
+    for b in bs:
+        head += f" {b} mAP50-95 | {b} mAP50 | {b} IoU | {b} drop | {b} recovery |"
+        sep += "---|---|---|---|---|"
+    lines += [head, sep]
+    for r in result["rows"]:
+        line = f"| {r['label']} | {r['backends'][bs[0]]['n']} |"
+        for b in bs:
+            e = r["backends"][b]
+            line += (f" {_fmt(e['map50_95'], e['map50_95_std'])} | {_fmt(e['map50'], e['map50_std'])}"
+                     f" | {_fmt(e['mean_iou'], e['mean_iou_std'])} | {_fmt(e['drop_pct'], pct=True)}"
+                     f" | {_fmt(e['recovery'])} |")
+        lines.append(line)
+    return "\n".join(lines) + "\n"
+
+
+def plot_predictions(image: np.ndarray, panels, path: Path, title: str) -> None:
+    """Input and each panel's masks (score >= VIS_CONF) overlaid, one colour per class."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    colours = np.array([[1.0, 0.35, 0.1], [0.1, 0.6, 1.0], [0.3, 1.0, 0.3]], dtype=np.float32)
+    fig, axes = plt.subplots(1, len(panels), figsize=(3.2 * len(panels), 3.6), squeeze=False)
+    base = image.astype(np.float32) / 255.0
+    for ax, (label, det) in zip(axes[0], panels):
+        shown = base.copy()
+        n = 0
+        if det is not None:
+            for k in np.flatnonzero(det.scores >= VIS_CONF):
+                m = det.masks[k]
+                shown[m] = 0.5 * shown[m] + 0.5 * colours[int(det.classes[k]) % len(colours)]
+                n += 1
+        ax.imshow(np.clip(shown, 0, 1))
+        ax.set_title(label if det is None else f"{label}\n{n} masks", fontsize=7)
+        ax.axis("off")
+    fig.suptitle(title, fontsize=8)
+    fig.tight_layout(rect=(0, 0, 1, 0.9))
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,145 @@
+"""`lsc eval` end to end on a tiny YOLOv8-seg: test split → compile → ORT + DPU → metrics."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from lsc.compiler import evaluate as ev
+from lsc.errors import LscInputError
+
+SEEDS = (0, 1)
+
+
+@pytest.fixture(scope="module")
+def result(tmp_path_factory):
+    from lsc.models.export import export_yolov8_seg
+
+    d = tmp_path_factory.mktemp("eval")
+    model = d / "t.onnx"
+    export_yolov8_seg(str(model), "n", imgsz=64, nc=2, width=0.0625, act="hardswish",
+                      attention="additive", seed=0)
+    out = d / "out"
+    # default_pool/size equal to the RC/AVIS sizes: the default row resolves to the AVIS+BC
+    # configuration and is shared with it (keeps the test in CI time)
+    res = ev.evaluate(model, out, test_count=3, calib_pool=6, calib_size=3, random_seeds=SEEDS,
+                      backends=("ort", "dpu"), default_pool=6, default_size=3, log=lambda m: None)
+    return out, res
+
+
+def test_outputs_written(result):
+    out, res = result
+    for name in ("eval.json", "eval.md", "predictions_lowlight.png"):
+        assert (out / name).is_file() and (out / name).stat().st_size > 0
+    assert json.loads((out / "eval.json").read_text()) == json.loads(json.dumps(res))
+    md = (out / "eval.md").read_text()
+    assert md == ev.format_table(res)
+    assert "N=6, K=3" in md and "seeds 0,1" in md
+    assert [r["name"] for r in res["rows"]] == ["fp32_source", "fp32", *ev.METHODS]
+    assert sum(1 for line in md.splitlines() if line.startswith("| INT8") or
+               line.startswith("| FP32")) == len(res["rows"])
+    assert (out / "predictions_lowlight.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert not [p for p in out.iterdir() if p.name.startswith(".eval-")]  # work dir removed
+
+
+def test_rows_metrics_and_seeds(result):
+    _, res = result
+    for r in res["rows"]:
+        for b in ("ort", "dpu"):
+            e = r["backends"][b]
+            for k in ("map50_95", "map50", "mean_iou"):
+                assert math.isfinite(e[k]) and 0.0 <= e[k] <= 1.0, (r["name"], b, k)
+            assert len(e["per_config"]) == e["n"]
+            assert e["map50_95"] == pytest.approx(np.mean([m["map50_95"] for m in e["per_config"]]))
+    rows = {r["name"]: r for r in res["rows"]}
+    assert [c["seed"] for c in rows["rc"]["configs"]] == list(SEEDS)
+    assert not any(c["bias_correction"] for c in rows["rc"]["configs"])
+    assert all(c["bias_correction"] and c["method"] == "random" for c in rows["rc_bc"]["configs"])
+    assert rows["avis"]["configs"][0]["method"] == "avis"
+    assert not rows["avis"]["configs"][0]["bias_correction"]
+    assert rows["default"]["same_configs_as"] == ["avis_bc"]
+    assert res["calibration"]["pool"] == 6 and res["calibration"]["size"] == 3
+    assert res["test"]["count"] == 3 and len(res["test"]["scene_seeds"]) == 3
+
+
+def test_fp32_runs_on_ort_only_and_int8_backends_agree(result):
+    _, res = result
+    for r in res["rows"]:
+        o, d = r["backends"]["ort"], r["backends"]["dpu"]
+        if r["runs_on"] == "ort-fp32":
+            assert o == d
+        else:
+            # the simulator is bit-exact with ORT: identical detections, identical metrics
+            assert o["per_config"] == d["per_config"], r["name"]
+
+
+def test_recovery_matches_recomputation(result):
+    _, res = result
+    rows = {r["name"]: r for r in res["rows"]}
+    for b in ("ort", "dpu"):
+        ref = rows["fp32"]["backends"][b]["map50_95"]
+        rc = rows["rc"]["backends"][b]["map50_95"]
+        for r in res["rows"]:
+            e = r["backends"][b]
+            want = None if abs(ref - rc) < 1e-12 else (e["map50_95"] - rc) / (ref - rc)
+            assert e["recovery"] == (None if want is None else pytest.approx(want))
+
+
+def test_drop_and_recovery_formula():
+    def row(name, m):
+        return {"name": name, "backends": {"ort": {"map50_95": m}}}
+
+    rows = [row("fp32", 0.802), row("rc", 0.749), row("rc_bc", 0.768), row("avis_bc", 0.786)]
+    ev._add_drop_recovery(rows, ("ort",))
+    got = {r["name"]: r["backends"]["ort"] for r in rows}
+    assert got["avis_bc"]["recovery"] == pytest.approx((0.786 - 0.749) / (0.802 - 0.749))
+    assert got["avis_bc"]["recovery"] == pytest.approx(0.698, abs=1e-3)  # the paper's 69.8%
+    assert got["rc"]["recovery"] == 0.0 and got["fp32"]["recovery"] == pytest.approx(1.0)
+    assert got["rc_bc"]["drop_pct"] == pytest.approx(100 * (0.802 - 0.768) / 0.802)
+    flat = [row("fp32", 0.0), row("rc", 0.0)]
+    ev._add_drop_recovery(flat, ("ort",))
+    assert flat[1]["backends"]["ort"]["recovery"] is None
+    assert flat[1]["backends"]["ort"]["drop_pct"] is None
+
+
+def test_test_split_is_the_dataset_split():
+    from lsc.data.lunar import generate_scene, scene_spec
+
+    images, gts, seeds, regimes = ev.lunar_test_split(2, (64, 64), data_seed=0)
+    s, reg, params = scene_spec(0, "test", 1)
+    sc = generate_scene(s, (64, 64), params)
+    assert seeds[1] == s and regimes[1] == reg
+    assert np.array_equal(images[1], sc.image)
+    assert np.array_equal(gts[1].masks, sc.masks) and np.array_equal(gts[1].classes, sc.classes)
+
+
+def test_bad_input(tmp_path):
+    with pytest.raises(LscInputError):
+        ev.evaluate(tmp_path / "missing.onnx", tmp_path / "o", test_count=1)
+    with pytest.raises(LscInputError):
+        ev.parse_int_list("0,x", "--seeds")
+    with pytest.raises(LscInputError):
+        ev.parse_names("ort,gpu", ev.BACKENDS, "--backends")
+    with pytest.raises(LscInputError):
+        ev.evaluate(tmp_path / "missing.onnx", tmp_path / "o", test_count=0)
+    with pytest.raises(LscInputError):
+        ev.evaluate(tmp_path / "missing.onnx", tmp_path / "o", calib_pool=4, calib_size=8)
+
+
+def test_cli_bad_input_is_one_line_error(tmp_path, capsys):
+    from lsc.cli import main
+
+    assert main(["eval", str(tmp_path / "missing.onnx"), "-o", str(tmp_path / "o")]) == 2
+    assert main(["eval", str(tmp_path / "missing.onnx"), "-o", str(tmp_path / "o"),
+                 "--seeds", "a"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("lsc: error:") == 2
+
+
+def test_lowlight_frame_prefers_low_light_regimes():
+    imgs = [np.full((4, 4, 3), v, np.uint8) for v in (10, 50, 30, 5)]
+    assert ev.lowlight_index(imgs, ["nominal", "dark", "low_sun", "bright"]) == 2
+    assert ev.lowlight_index(imgs, ["nominal"] * 4) == 3
