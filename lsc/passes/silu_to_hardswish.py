@@ -84,7 +84,7 @@ MODES = ("batch", "sequential", "auto")
 
 def silu(x: np.ndarray) -> np.ndarray:
     x = np.asarray(x, dtype=np.float64)
-    return x / (1.0 + np.exp(-x))
+    return 0.5 * x * (1.0 + np.tanh(0.5 * x))  # x·σ(x) without exp overflow
 
 
 def hardswish(x: np.ndarray) -> np.ndarray:
