@@ -10,6 +10,8 @@ reports its wall time and peak RSS (``ru_maxrss``), one after the other in this 
   correction (with its held-out guard), equalization auto, evaluation on 8 candidates.
 
 ``--sizes`` repeats lsc-matched and lsc-default at several K for the flatness of peak RSS.
+``--baseline-src DIR`` also runs lsc-matched from another source tree (a checkout of the
+code before a change, first on PYTHONPATH) in the same run, as ``lsc-matched-baseline``.
 Also prints the INT8-vs-FP32 output error (mean relative L2) of each quantized model on
 held-out images. Images are synthetic lunar scenes written as PNG files.
 
@@ -72,11 +74,11 @@ def _child(args) -> None:
         else:
             cfg = QuantConfig(size=args.k, method="avis")
         res = quantize(model, dpu, src, cfg)
-        out = work / f"{args.child}_k{args.k}.onnx"
+        out = work / f"{args.label or args.child}_k{args.k}.onnx"
         onnx.save(res.model, str(out))
     seconds = time.perf_counter() - t0
     rss_mb = _peak_rss_mb()
-    print(json.dumps({"run": args.child, "k": args.k, "seconds": round(seconds, 2),
+    print(json.dumps({"run": args.label or args.child, "k": args.k, "seconds": round(seconds, 2),
                       "peak_rss_mb": round(rss_mb, 1), "model": str(out)}))
 
 
@@ -107,13 +109,19 @@ def _prepare(args, work: Path) -> None:
             cv2.imwrite(str(d / f"{i:05d}.png"), src.image(i)[:, :, ::-1])
 
 
-def _run(work: Path, child: str, k: int) -> dict:
-    cmd = [sys.executable, __file__, "--child", child, "--k", str(k), "--work", str(work)]
-    out = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ))
+def _run(work: Path, child: str, k: int, src: str | None = None) -> dict:
+    label = f"{child}-baseline" if src else child
+    cmd = [sys.executable, __file__, "--child", child, "--k", str(k), "--work", str(work),
+           "--label", label]
+    env = dict(os.environ)
+    if src:
+        env["PYTHONPATH"] = os.pathsep.join([str(Path(src).resolve())]
+                                            + [p for p in [env.get("PYTHONPATH")] if p])
+    out = subprocess.run(cmd, capture_output=True, text=True, env=env)
     if out.returncode:
-        raise SystemExit(f"{child} K={k} failed:\n{out.stderr[-3000:]}")
+        raise SystemExit(f"{label} K={k} failed:\n{out.stderr[-3000:]}")
     rec = json.loads(out.stdout.strip().splitlines()[-1])
-    print(f"  {child:12s} K={k:4d}  {rec['seconds']:8.1f} s  {rec['peak_rss_mb']:8.0f} MB", flush=True)
+    print(f"  {label:21s} K={k:4d}  {rec['seconds']:8.1f} s  {rec['peak_rss_mb']:8.0f} MB", flush=True)
     return rec
 
 
@@ -145,6 +153,9 @@ def main() -> None:
     ap.add_argument("--held-out", type=int, default=4)
     ap.add_argument("--work", default=None)
     ap.add_argument("--child", default=None)
+    ap.add_argument("--label", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--baseline-src", default=None,
+                    help="also run lsc-matched from this source tree (before/after, same run)")
     ap.add_argument("--skip-default", action="store_true", help="only the matched comparison")
     ap.add_argument("--flat-runs", default="lsc-matched,lsc-default",
                     help="which lsc runs repeat at every --sizes K")
@@ -157,6 +168,8 @@ def main() -> None:
     print(f"YOLOv8{args.variant}-seg at {args.imgsz}, workdir {work}, {os.cpu_count()} cores")
     _prepare(args, work)
     recs = [_run(work, "ort", args.k), _run(work, "lsc-matched", args.k)]
+    if args.baseline_src:
+        recs.append(_run(work, "lsc-matched", args.k, args.baseline_src))
     if not args.skip_default:
         recs.append(_run(work, "lsc-default", args.k))
     flat = {}

@@ -43,8 +43,16 @@ class AbsHistogram:
             self.counts[: self.bins // 2] = c[0::2] + c[1::2]
             self.exp += 1
 
-    def update(self, x: np.ndarray) -> None:
-        a = np.abs(np.asarray(x, dtype=np.float32).ravel())
+    def update(self, x: np.ndarray, overwrite: bool = False) -> None:
+        """Add the values of ``x``. ``overwrite=True`` lets it take |x| in place when ``x``
+        is a writable C-contiguous float32 array (one full-size copy fewer); the caller
+        must not read ``x`` afterwards."""
+        a = np.asarray(x, dtype=np.float32)
+        if overwrite and a is x and a.flags.c_contiguous and a.flags.writeable:
+            a = a.reshape(-1)
+            np.abs(a, out=a)
+        else:
+            a = np.abs(a.ravel())
         if a.size == 0:
             return
         self.count += a.size

@@ -1,8 +1,15 @@
 """The calibration + quantization stage: select, observe, place positions, insert QDQ,
 correct biases, optionally equalize. One entry point, ``quantize``.
 
-Passes over the data (each a forward per image through ORT with optimizations off and the
-needed tensors added as graph outputs; every reduction streams, see ``observers.py``):
+Passes over the data (each a forward per image through ORT with the needed tensors added as
+graph outputs; every reduction streams, see ``observers.py``). The float-model observation
+passes (1, 2) use ``observer_session``: ORT's basic graph optimizations (constant folding,
+redundant-node elimination; a fusion never removes a tensor that is a graph output, so every
+tap is still produced; with BN already folded by ``lsc.passes.fold_batchnorm`` the taps are
+bit-identical to the unoptimized session's, tests/calib/test_stats_speed.py, otherwise equal
+up to float rounding) and no CPU memory arena (each intermediate is freed after its last
+reader, so peak RSS is the session plus one image's taps, which the statistics pass drops
+before the next forward). Passes over quantized models keep optimizations off.
 1. scoring (AVIS / k-center only): every pool candidate, float model, score layers only,
    plus the flat-frame forward for the positivity filter;
 2. statistics: every selected image, float model: |x| histograms of all quantization
@@ -27,6 +34,7 @@ from typing import Callable
 
 import numpy as np
 import onnx
+import onnxruntime as ort
 
 from lsc.calib import avis, bias_correction, equalization, fixpos, qdq, selection
 from lsc.calib.observers import AbsHistogram, ChannelMean, ErrorMeter, spatial_variance_terms
@@ -93,6 +101,32 @@ def _runner(model: onnx.ModelProto, names: list[str], threads: int):
     return run
 
 
+def observer_session(model: onnx.ModelProto, names: list[str], threads: int
+                     ) -> ort.InferenceSession:
+    """A CPU session over the FLOAT ``model`` with ``names`` tapped as graph outputs, for
+    observation only: ORT_ENABLE_BASIC and the CPU memory arena off (see the module doc).
+    Not for QDQ models (basic level includes QDQ rewrites)."""
+    opts = ort.SessionOptions()
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_BASIC
+    opts.intra_op_num_threads = threads
+    opts.inter_op_num_threads = 1
+    opts.enable_cpu_mem_arena = False
+    opts.log_severity_level = 3
+    data = with_outputs(model, names).SerializeToString()
+    return ort.InferenceSession(data, sess_options=opts, providers=["CPUExecutionProvider"])
+
+
+def _observer(model: onnx.ModelProto, names: list[str], threads: int):
+    """``run(feed) -> {name: array}`` over ``observer_session``; the arrays are fresh and
+    owned by the caller (the statistics pass overwrites them in place)."""
+    sess = observer_session(model, names, threads)
+    want = list(dict.fromkeys(names))
+
+    def run(feed):
+        return dict(zip(want, sess.run(want, feed)))
+    return run
+
+
 def _threads(cfg: QuantConfig) -> int:
     return cfg.threads or os.cpu_count() or 1
 
@@ -113,7 +147,7 @@ def _select(model, plan, source: CalibSource, cfg: QuantConfig, say):
         if not layers:
             raise LscInputError(f"--calib-method {cfg.method} needs DPU convolutions to score; "
                                 "use --calib-method random")
-        run = _runner(model, layers, _threads(cfg))
+        run = _observer(model, layers, _threads(cfg))
         terms = {}
         for i, feed in source.iter_feeds():
             keys[i] = content_key(feed)
@@ -149,23 +183,27 @@ def _select(model, plan, source: CalibSource, cfg: QuantConfig, say):
 
 
 def _statistics(model, plan, source, picked, cfg):
-    """Pass 2 on ``model`` → (histograms, conv output means, AVIS score per image)."""
+    """Pass 2 on ``model`` → (histograms, conv output means, AVIS score per image). The
+    scores are computed only for ``method='random'``: AVIS and k-center already scored
+    every candidate in pass 1 and the report takes those."""
     convs_out = (list(dict.fromkeys(c.qpoint for c in plan.convs)) if cfg.bias_correction
                  else [])
-    layers = plan.score_layers()
+    layers = plan.score_layers() if cfg.method == "random" else []
     names = list(dict.fromkeys(plan.observed + convs_out))
-    run = _runner(model, names, _threads(cfg))
+    run = _observer(model, names, _threads(cfg))
     hists = {t: AbsHistogram(cfg.bins) for t in plan.observed}
     means = {t: ChannelMean() for t in convs_out}
     scores = {}
+    inputs = {v.name for v in model.graph.input}     # never scribble on (a copy of) a feed
     for i, feed in source.iter_feeds(picked):
         outs = run(feed)
-        for t, h in hists.items():
-            h.update(outs[t])
         for t, m in means.items():
             m.update(outs[t])
         if layers:
             scores[i] = float(spatial_variance_terms([outs[t] for t in layers]).mean())
+        for t, h in hists.items():       # last reader: |x| is taken in place, then released
+            h.update(outs.pop(t), overwrite=t not in inputs)
+        del outs, feed                   # before the next forward allocates its taps
     return hists, {t: m.mean() for t, m in means.items()}, scores
 
 
