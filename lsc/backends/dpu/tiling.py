@@ -209,19 +209,27 @@ class Tiler:
                 self.move_tensor("SAVE", lid, y.name, r0 * y.w, (r1 - r0) * y.w, c0, n, out_addr)
 
     def _upsample(self, lid: int, L: Layer) -> None:
+        """Channel chunks (halving until one input row's output fits, as for pooling), then
+        row bands: a 1x1 → HxW broadcast (additive attention) replicates one row fh times."""
         A = self.arch
         x, y = self.T[L.inputs[0]], self.T[L.output]
         fh, fw = L.p["fh"], L.p["fw"]
-        bands = self._bands(x.h, lambda r: _a16(r * x.w * x.c) + r * fh * y.w * x.c <= A.fmap_bank_bytes)
-        if not bands:
+        c_t = x.c
+        while c_t >= 1 and _a16(x.w * c_t) + fh * y.w * c_t > A.fmap_bank_bytes:
+            c_t //= 2
+        if c_t < 1:
             raise LscInputError(f"layer {L.name!r}: one row does not fit the feature-map bank")
-        for r0, r1 in bands:
-            ih = r1 - r0
-            self.move_tensor("LOAD", lid, x.name, r0 * x.w, ih * x.w, 0, x.c, 0)
-            out_addr = _a16(ih * x.w * x.c)
-            self._emit(isa.make("UPSAMPLE", layer=lid, in_addr=0, out_addr=out_addr, fh=fh, fw=fw,
-                                in_h=ih, in_w=x.w, c=x.c))
-            self.move_tensor("SAVE", lid, y.name, r0 * fh * y.w, ih * fh * y.w, 0, y.c, out_addr)
+        for c0 in range(0, x.c, c_t):
+            n = min(x.c, c0 + c_t) - c0
+            bands = self._bands(x.h, lambda r, n=n: _a16(r * x.w * n) + r * fh * y.w * n
+                                <= A.fmap_bank_bytes)
+            for r0, r1 in bands:
+                ih = r1 - r0
+                self.move_tensor("LOAD", lid, x.name, r0 * x.w, ih * x.w, c0, n, 0)
+                out_addr = _a16(ih * x.w * n)
+                self._emit(isa.make("UPSAMPLE", layer=lid, in_addr=0, out_addr=out_addr, fh=fh,
+                                    fw=fw, in_h=ih, in_w=x.w, c=n))
+                self.move_tensor("SAVE", lid, y.name, r0 * fh * y.w, ih * fh * y.w, c0, n, out_addr)
 
     def _pixel_runs(self, npix: int, per_pix: int, extra: int = 0) -> list[tuple[int, int]]:
         run = (self.arch.fmap_bank_bytes - extra - 64) // per_pix

@@ -153,3 +153,23 @@ def test_reference_mode_is_bit_exact_with_hardswish(hswish_model):
     assert rep["hardswish"] == "exact"
     r = compare(q, blob, [feeds], per_layer=True)
     assert r.bit_exact and r.first_divergence is None, r.format()
+
+
+def test_upsample_splits_channels_when_one_row_does_not_fit():
+    """A 1x1 → 32x32 broadcast (additive attention) of 64 channels: one input row's output is
+    64 KiB; with a 16 KiB bank the upsample is tiled by channel chunks and stays exact."""
+    from onnx import helper, numpy_helper
+
+    from qdq_fixture import make_model, quantize_model, vinfo
+
+    rng = np.random.default_rng(5)
+    scales = numpy_helper.from_array(np.array([1, 1, 32, 32], np.float32), "sc")
+    m = make_model([helper.make_node("Resize", ["x", "", "sc"], ["y"], name="up", mode="nearest")],
+                   [vinfo("x", [1, 64, 1, 1])], [vinfo("y", [1, 64, 32, 32])], {})
+    m.graph.initializer.append(scales)
+    x = rng.normal(0, 1, (1, 64, 1, 1)).astype(np.float32)
+    q = quantize_model(m, {"x": x})
+    blob, _ = DpuBackend(Arch(fmap_bank_bytes=16 * 1024)).compile(q)
+    ups = [i for i in read(blob).instrs if i.op == "UPSAMPLE"]
+    assert len(ups) > 1 and max(i.f["c"] for i in ups) < 64
+    np.testing.assert_array_equal(run_xmodel(blob, {"x": x})["y"], _ort(q, {"x": x})["y"])
