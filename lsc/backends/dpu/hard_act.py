@@ -75,10 +75,10 @@ def spell(source: str, kind: str, o: int, g: int, prefix: str) -> tuple[list[onn
     return nodes, inits, n("Cast", [yo], "out", to=TensorProto.FLOAT)
 
 
-def match(name: str, prod: dict, const) -> Spelled | None:
-    """The spelled chain ending in float tensor ``name`` (what a QuantizeLinear reads), or None.
-    ``prod``: tensor → producing node; ``const(name)``: constant value or None."""
-    chain: list[onnx.NodeProto] = []
+def _walker(prod: dict, const, chain: list):
+    """``step(tensor, op)``: the producer of ``tensor`` if it is an ``op`` (appended to
+    ``chain``); ``cval(node, idx)``: that input's scalar constant. Both raise LookupError on
+    a mismatch, which the matchers turn into "no match"."""
 
     def step(tensor, op):
         node = prod.get(tensor)
@@ -92,6 +92,16 @@ def match(name: str, prod: dict, const) -> Spelled | None:
         if v is None or v.size != 1:
             raise LookupError
         return float(v.reshape(()))
+
+    return step, cval
+
+
+def match(name: str, prod: dict, const) -> Spelled | None:
+    """The spelled chain ending in float tensor ``name`` (what a QuantizeLinear reads), or None.
+    ``prod``: tensor → producing node; ``const(name)``: constant value or None."""
+    chain: list[onnx.NodeProto] = []
+
+    step, cval = _walker(prod, const, chain)
 
     try:
         out = step(name, "Cast")
@@ -168,18 +178,7 @@ def match_gap(name: str, prod: dict, const) -> SpelledPool | None:
     """The spell_gap chain ending in ``name``, or None."""
     chain = []
 
-    def step(tensor, op):
-        node = prod.get(tensor)
-        if node is None or node.op_type != op:
-            raise LookupError
-        chain.append(node)
-        return node
-
-    def cval(node, idx):
-        v = const(node.input[idx]) if len(node.input) > idx and node.input[idx] else None
-        if v is None or v.size != 1:
-            raise LookupError
-        return float(v.reshape(()))
+    step, cval = _walker(prod, const, chain)
 
     try:
         out = step(name, "Cast")
