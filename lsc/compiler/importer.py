@@ -17,6 +17,7 @@ from google.protobuf.message import DecodeError
 
 from lsc.errors import LscInputError
 from lsc.ir.graph import count_params, initializer_map
+from lsc.ir.graph import default_opset as graph_default_opset
 
 MIN_OPSET = 11
 MAX_OPSET = 21
@@ -88,10 +89,10 @@ def load_model(path: str | Path) -> tuple[onnx.ModelProto, str]:
 
 
 def default_opset(model: onnx.ModelProto) -> int:
-    for imp in model.opset_import:
-        if imp.domain in ("", "ai.onnx"):
-            return imp.version
-    raise LscInputError("model imports no default-domain (ai.onnx) opset")
+    version = graph_default_opset(model)
+    if version is None:
+        raise LscInputError("model imports no default-domain (ai.onnx) opset")
+    return version
 
 
 def _check_references(graph: onnx.GraphProto) -> None:

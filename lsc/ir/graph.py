@@ -159,6 +159,14 @@ def _outer_refs(g: onnx.GraphProto) -> Iterable[str]:
                 yield inp
 
 
+def default_opset(model: onnx.ModelProto) -> int | None:
+    """The default-domain (ai.onnx) opset the model imports, or None."""
+    for imp in model.opset_import:
+        if imp.domain in ("", "ai.onnx"):
+            return int(imp.version)
+    return None
+
+
 def real_inputs(model: onnx.ModelProto) -> list[tuple[str, tuple, int]]:
     """(name, shape, onnx elem type) of the graph inputs that are not initializers; unknown
     or symbolic dims are None."""

@@ -25,6 +25,8 @@ from typing import Iterable, Iterator
 import numpy as np
 import onnx
 
+from lsc.ir.graph import default_opset as graph_default_opset
+
 from lsc.errors import LscInputError, LscInternalError
 from lsc.ir.ort import make_session, with_outputs
 from lsc.passes.base import PassContext
@@ -186,7 +188,5 @@ def copy_model(model: onnx.ModelProto) -> onnx.ModelProto:
 
 
 def default_opset(model: onnx.ModelProto) -> int:
-    for op in model.opset_import:
-        if op.domain in ("", "ai.onnx"):
-            return int(op.version)
-    return 0
+    """The ai.onnx opset, 0 when the model imports none (passes then refuse to run)."""
+    return graph_default_opset(model) or 0
