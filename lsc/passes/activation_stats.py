@@ -25,9 +25,8 @@ from typing import Iterable, Iterator
 import numpy as np
 import onnx
 
-from lsc.ir.graph import default_opset as graph_default_opset
-
 from lsc.errors import LscInputError, LscInternalError
+from lsc.ir.graph import default_opset as graph_default_opset
 from lsc.ir.ort import make_session, with_outputs
 from lsc.passes.base import PassContext
 
