@@ -41,6 +41,8 @@ def parse(argv=None) -> TrainConfig:
     p.add_argument("--threads", type=int, default=d.threads)
     p.add_argument("--out", default=d.out, help="run folder: checkpoints, results.csv/.md, model.onnx")
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    p.add_argument("--init-weights", default=None,
+                   help="start from the weights of a checkpoint (best.pt / last.pt of an earlier run)")
     p.add_argument("--time-limit-min", type=float, default=None,
                    help="fit the run into this many minutes of training (epochs are lowered)")
     a = p.parse_args(argv)

@@ -23,11 +23,12 @@ from lsc.errors import LscInputError
 from lsc.passes.base import PassContext, PassManager, build_pipeline
 from lsc.passes.pipeline import select_passes
 
-# Defaults of the calibration stage: K = 32 from a pool of max(64, 2K) candidates (AVIS needs
-# a pool to choose from; the synthetic source renders any number). docs/calibration.md.
-DEFAULT_CALIB_METHOD = "avis"
+# Defaults of the calibration stage: k-center coverage selection of K = 16 from a pool of
+# max(64, 2K) candidates (a selection needs a pool to choose from; the synthetic source
+# renders any number). Chosen by measurement: docs/calibration.md, "The default".
+DEFAULT_CALIB_METHOD = "kcenter"
 DEFAULT_CALIB_POOL = 64
-DEFAULT_CALIB_SIZE = 32
+DEFAULT_CALIB_SIZE = 16
 
 
 @dataclass

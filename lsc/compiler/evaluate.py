@@ -72,6 +72,9 @@ CONF_THRES = 0.001
 IOU_THRES = 0.7
 MAX_DET = 100
 VIS_CONF = 0.25
+# Instance-size buckets of the by-area figures: closed ranges of mask pixel counts (COCO's
+# area-range test), so (0, 63) is area < 64; 1e10 is COCO's "no upper bound" (1e5**2).
+AREA_RANGES = {"area<64": (0, 63), "64<=area<256": (64, 255), "area>=256": (256, 1e10)}
 
 
 @dataclass(frozen=True)
@@ -203,6 +206,7 @@ class _Scorer:
 
     def score(self, run: Callable[[dict], dict]) -> tuple[dict, object]:
         """(metrics dict, detections of image ``keep``)."""
+        from lsc.data.lunar import CLASS_NAMES
         from lsc.tasks.yoloseg import evaluate_masks
 
         preds, kept = [], None
@@ -213,9 +217,22 @@ class _Scorer:
             preds.append(_Packed(det.boxes, det.scores, det.classes, det.masks))
             if i == self.keep:
                 kept = det.copy()
-        m = evaluate_masks(self.gts, preds)
+        m = evaluate_masks(self.gts, preds, area_ranges=AREA_RANGES)
+        # {class: AP} -> {name: AP} over every class of the head, -1.0 where it has no
+        # ground truth; 0 rock, 1 crater for a 2-class head, else the index as a string
+        nc = self.post.num_classes if self.post is not None else 0
+
+        def names(ap: dict) -> dict:
+            return {(CLASS_NAMES[c] if nc == len(CLASS_NAMES) and c < nc else str(c)): float(ap.get(c, -1.0))
+                    for c in sorted(set(range(nc)) | set(ap))}
+
         return {"map50_95": m.map50_95, "map50": m.map50, "mean_iou": m.mean_iou,
-                "num_pred": m.num_pred, "num_matched": m.num_matched}, kept
+                "num_pred": m.num_pred, "num_matched": m.num_matched, "num_gt": m.num_gt,
+                "per_class_ap": names(m.per_class_ap),
+                "by_area": {r: {"area_range": list(e["area_range"]), "map50_95": e["map50_95"],
+                                "map50": e["map50"], "per_class_ap": names(e["per_class_ap"]),
+                                "num_gt": e["num_gt"]}
+                            for r, e in m.by_area.items()}}, kept
 
 
 def plan(methods: Sequence[str], seeds: Sequence[int], pool: int, size: int,
@@ -423,7 +440,8 @@ def _fmt(v, std=None, pct=False) -> str:
 
 
 def format_table(result: dict) -> str:
-    """The markdown table: one line per row, per backend mAP50-95 / mAP50 / IoU / drop / recovery."""
+    """The markdown table: one line per row, per backend mAP50-95 / mAP50 / IoU / drop / recovery;
+    beneath it the FP32 row's mAP50-95 by class and instance size (``_size_table``)."""
     cal, test = result["calibration"], result["test"]
     bs = result["backends"]
     lines = [f"# lsc eval: {result['model']}", "",
@@ -449,7 +467,34 @@ def format_table(result: dict) -> str:
                      f" | {_fmt(e['mean_iou'], e['mean_iou_std'])} | {_fmt(e['drop_pct'], pct=True)}"
                      f" | {_fmt(e['recovery'])} |")
         lines.append(line)
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines + _size_table(result)) + "\n"
+
+
+def _size_table(result: dict) -> list[str]:
+    """Markdown lines: FP32 (legalized) mask mAP50-95 per class and instance size; [] when
+    the result has no by-area figures (an eval.json written before they existed)."""
+    fp32 = next((r for r in result["rows"] if r["name"] == "fp32"), None)
+    m = fp32["backends"][result["backends"][0]]["per_config"][0] if fp32 else {}
+    if "by_area" not in m or "per_class_ap" not in m:
+        return []
+
+    def cell(v):
+        return _fmt(None if v < 0 else v)
+
+    ranges = list(m["by_area"])
+    lines = ["", "## FP32 by class and size", "",
+             f"Mask mAP50-95 of the {LABELS['fp32']} row by instance area (mask pixels, COCO "
+             "area-range rules; – = no ground truth of that kind).", "",
+             "| class | all | " + " | ".join(ranges) + " |", "|---|---|" + "---|" * len(ranges),
+             "| all classes | " + " | ".join([cell(m["map50_95"])] + [cell(m["by_area"][r]["map50_95"])
+                                             for r in ranges]) + " |"]
+    for c, ap in m["per_class_ap"].items():
+        lines.append(f"| {c} | " + " | ".join([cell(ap)] + [cell(m["by_area"][r]["per_class_ap"][c])
+                                                             for r in ranges]) + " |")
+    if "num_gt" in m:
+        lines.append("| ground-truth instances | " + " | ".join(
+            str(v) for v in [m["num_gt"]] + [m["by_area"][r]["num_gt"] for r in ranges]) + " |")
+    return lines
 
 
 def plot_predictions(image: np.ndarray, panels, path: Path, title: str) -> None:

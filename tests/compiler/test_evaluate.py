@@ -23,8 +23,8 @@ def result(tmp_path_factory):
     export_yolov8_seg(str(model), "n", imgsz=64, nc=2, width=0.0625, act="hardswish",
                       attention="additive", seed=0)
     out = d / "out"
-    # default_pool/size equal to the RC/AVIS sizes: the default row resolves to the AVIS+BC
-    # configuration and is shared with it (keeps the test in CI time)
+    # default_pool/size equal to the RC/AVIS sizes (keeps the test in CI time); the default
+    # row shares a compile with AVIS+BC only when the driver's default method is AVIS
     res = ev.evaluate(model, out, test_count=3, calib_pool=6, calib_size=3, random_seeds=SEEDS,
                       backends=("ort", "dpu"), default_pool=6, default_size=3, log=lambda m: None)
     return out, res
@@ -60,7 +60,11 @@ def test_rows_metrics_and_seeds(result):
     assert all(c["bias_correction"] and c["method"] == "random" for c in rows["rc_bc"]["configs"])
     assert rows["avis"]["configs"][0]["method"] == "avis"
     assert not rows["avis"]["configs"][0]["bias_correction"]
-    assert rows["default"]["same_configs_as"] == ["avis_bc"]
+    from lsc.compiler.driver import DEFAULT_CALIB_METHOD
+    d = rows["default"]["configs"][0]
+    assert d["method"] == DEFAULT_CALIB_METHOD and d["bias_correction"]
+    assert (d["pool"], d["size"]) == (6, 3)
+    assert rows["default"]["same_configs_as"] == (["avis_bc"] if DEFAULT_CALIB_METHOD == "avis" else [])
     assert res["calibration"]["pool"] == 6 and res["calibration"]["size"] == 3
     assert res["test"]["count"] == 3 and len(res["test"]["scene_seeds"]) == 3
 
@@ -143,3 +147,55 @@ def test_lowlight_frame_prefers_low_light_regimes():
     imgs = [np.full((4, 4, 3), v, np.uint8) for v in (10, 50, 30, 5)]
     assert ev.lowlight_index(imgs, ["nominal", "dark", "low_sun", "bright"]) == 2
     assert ev.lowlight_index(imgs, ["nominal"] * 4) == 3
+
+
+def test_per_class_and_by_area_figures(result):
+    """Every run carries per-class AP (rock, crater) and the AREA_RANGES figures; the
+    ground-truth counts per size are those of the test split's masks."""
+    out, res = result
+    _, gts, _, _ = ev.lunar_test_split(3, (64, 64), data_seed=0)
+    areas = np.concatenate([g.masks.sum(axis=(1, 2)) for g in gts])
+    classes = np.concatenate([g.classes for g in gts])
+    for r in res["rows"]:
+        for b in ("ort", "dpu"):
+            for m in r["backends"][b]["per_config"]:
+                assert list(m["per_class_ap"]) == ["rock", "crater"]
+                assert m["num_gt"] == areas.size
+                for name in ("rock", "crater"):
+                    has_gt = bool(np.any(classes == ("rock", "crater").index(name)))
+                    assert (m["per_class_ap"][name] >= 0.0) == has_gt
+                    assert m["per_class_ap"][name] <= 1.0
+                assert list(m["by_area"]) == list(ev.AREA_RANGES)
+                for rng, e in m["by_area"].items():
+                    lo, hi = ev.AREA_RANGES[rng]
+                    assert e["area_range"] == [lo, hi]
+                    assert e["num_gt"] == int(np.count_nonzero((areas >= lo) & (areas <= hi)))
+                    assert (e["map50_95"] == -1.0) == (e["num_gt"] == 0)
+                    assert -1.0 <= e["map50"] <= 1.0 and list(e["per_class_ap"]) == ["rock", "crater"]
+                assert sum(e["num_gt"] for e in m["by_area"].values()) == m["num_gt"]
+    md = (out / "eval.md").read_text()
+    assert "## FP32 by class and size" in md
+    assert "| class | all | " + " | ".join(ev.AREA_RANGES) + " |" in md
+
+
+def test_size_table_cells(result):
+    import copy
+
+    _, res = result
+    res = copy.deepcopy(res)
+    for b in res["backends"]:
+        m = next(r for r in res["rows"] if r["name"] == "fp32")["backends"][b]["per_config"][0]
+        m.update(map50_95=0.25, num_gt=7, per_class_ap={"rock": 0.5, "crater": -1.0})
+        m["by_area"] = {k: {"area_range": list(v), "map50_95": 0.125 * (i + 1), "map50": 0.5, "num_gt": i,
+                            "per_class_ap": {"rock": 0.1 * (i + 1), "crater": -1.0}}
+                        for i, (k, v) in enumerate(ev.AREA_RANGES.items())}
+    lines = ev.format_table(res).splitlines()
+    assert "| all classes | 0.250 | 0.125 | 0.250 | 0.375 |" in lines
+    assert "| rock | 0.500 | 0.100 | 0.200 | 0.300 |" in lines
+    assert "| crater | – | – | – | – |" in lines
+    assert "| ground-truth instances | 7 | 0 | 1 | 2 |" in lines
+    for r in res["rows"]:  # an eval.json from before the by-area figures: main table only
+        for b in res["backends"]:
+            for m in r["backends"][b]["per_config"]:
+                m.pop("by_area", None)
+    assert "by class and size" not in ev.format_table(res)

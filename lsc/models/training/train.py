@@ -101,6 +101,7 @@ class TrainConfig:
     resume: bool = False
     time_limit_min: float | None = None
     export: bool = True
+    init_weights: str | None = None
 
     def check(self) -> "TrainConfig":
         check_imgsz(self.imgsz)
@@ -268,6 +269,22 @@ def _train(cfg: TrainConfig, log: Callable[[str], None]) -> Path:
         start_epoch = ck["epoch"] + 1
         best, best_epoch, rows = ck["best_fitness"], ck["best_epoch"], ck["rows"]
         log(f"resumed from {last}: epoch {start_epoch}/{epochs}, best val mAP50-95 {best:.4f}")
+    elif cfg.init_weights:
+        # Warm start: weights only (the EMA of an earlier run); optimizer, schedule and EMA
+        # averaging start fresh, so this run's cosine spans its own epochs.
+        src = Path(cfg.init_weights)
+        if not src.exists():
+            raise LscInputError(f"--init-weights: no checkpoint {src}")
+        ck = torch.load(src, map_location="cpu", weights_only=False)
+        state = ck.get("ema") or ck.get("model")
+        if state is None:
+            raise LscInputError(f"--init-weights: {src} holds neither 'ema' nor 'model' weights")
+        try:
+            model.load_state_dict(state)
+        except RuntimeError as e:
+            raise LscInputError(f"--init-weights: {src} does not match this model: {str(e).splitlines()[0]}")
+        ema.ema.load_state_dict(state)
+        log(f"initialized weights from {src}")
     log(f"train {n} images, val {len(val_src)}, {nb} batches/epoch of {cfg.batch}, imgsz {cfg.imgsz}, "
         f"{sum(p.numel() for p in model.parameters())} params")
 
