@@ -1,7 +1,8 @@
 """Calibration cost: lsc.calib.quantize vs onnxruntime.quantization.quantize_static.
 
 Same model, same calibration images, same machine, each run in a fresh subprocess that
-reports its wall time and peak RSS (``ru_maxrss``), one after the other in this run:
+reports its wall time, CPU time (all its threads, ORT's spinning workers included) and peak
+RSS (VmHWM), one after the other in this run:
 
 - ``ort``: quantize_static, QDQ, MinMax, per-tensor, symmetric int8 (its defaults otherwise);
 - ``lsc-matched``: lsc with the same work: K images, one statistics pass, no selection
@@ -11,7 +12,8 @@ reports its wall time and peak RSS (``ru_maxrss``), one after the other in this 
 
 ``--sizes`` repeats lsc-matched and lsc-default at several K for the flatness of peak RSS.
 ``--baseline-src DIR`` also runs lsc-matched from another source tree (a checkout of the
-code before a change, first on PYTHONPATH) in the same run, as ``lsc-matched-baseline``.
+code before a change, first on PYTHONPATH) in the same run, as ``lsc-matched-baseline``,
+and says whether the two quantized models are byte-identical.
 Also prints the INT8-vs-FP32 output error (mean relative L2) of each quantized model on
 held-out images. Images are synthetic lunar scenes written as PNG files.
 
@@ -48,7 +50,7 @@ def _child(args) -> None:
     model_path = work / "model.onnx"
     model = onnx.load(str(model_path))
     src = FolderSource(work / "images", model, pool=args.k)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     if args.child == "ort":
         from onnxruntime.quantization import (CalibrationDataReader, CalibrationMethod,
                                               QuantFormat, QuantType, quantize_static)
@@ -76,10 +78,11 @@ def _child(args) -> None:
         res = quantize(model, dpu, src, cfg)
         out = work / f"{args.label or args.child}_k{args.k}.onnx"
         onnx.save(res.model, str(out))
-    seconds = time.perf_counter() - t0
+    seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
     rss_mb = _peak_rss_mb()
     print(json.dumps({"run": args.label or args.child, "k": args.k, "seconds": round(seconds, 2),
-                      "peak_rss_mb": round(rss_mb, 1), "model": str(out)}))
+                      "cpu_seconds": round(cpu, 2), "peak_rss_mb": round(rss_mb, 1),
+                      "model": str(out)}))
 
 
 def _prepare(args, work: Path) -> None:
@@ -121,7 +124,8 @@ def _run(work: Path, child: str, k: int, src: str | None = None) -> dict:
     if out.returncode:
         raise SystemExit(f"{label} K={k} failed:\n{out.stderr[-3000:]}")
     rec = json.loads(out.stdout.strip().splitlines()[-1])
-    print(f"  {label:21s} K={k:4d}  {rec['seconds']:8.1f} s  {rec['peak_rss_mb']:8.0f} MB", flush=True)
+    print(f"  {label:21s} K={k:4d}  {rec['seconds']:8.1f} s  {rec['cpu_seconds']:8.1f} s CPU"
+          f"  {rec['peak_rss_mb']:8.0f} MB", flush=True)
     return rec
 
 
@@ -187,7 +191,13 @@ def main() -> None:
     for r in recs[1:]:
         if r["k"] == args.k:
             summary[f"{r['run']}_time_ratio"] = round(r["seconds"] / ort_r["seconds"], 3)
+            summary[f"{r['run']}_cpu_ratio"] = round(r["cpu_seconds"] / ort_r["cpu_seconds"], 3)
             summary[f"{r['run']}_rss_ratio"] = round(r["peak_rss_mb"] / ort_r["peak_rss_mb"], 3)
+    base = next((r for r in recs if r["run"] == "lsc-matched-baseline"), None)
+    if base:
+        ours = next(r for r in recs if r["run"] == "lsc-matched" and r["k"] == args.k)
+        summary["lsc-matched_identical_to_baseline"] = (Path(base["model"]).read_bytes()
+                                                        == Path(ours["model"]).read_bytes())
     summary["rss_flatness"] = {c: {"by_k": v, "max_over_min": round(max(v.values()) / min(v.values()), 3)}
                                for c, v in flat.items()}
     (work / "results.json").write_text(json.dumps(summary, indent=1))

@@ -44,14 +44,16 @@ def nonoverflow_pos(amax: float) -> int:
 
 def _sq_error(points: np.ndarray, weights: np.ndarray | None, pos: int) -> float:
     """Squared error of quantizing the non-negative ``points`` at ``pos`` (STD_ROUND is
-    floor(x + 0.5) for x ≥ 0; the positive side saturates at 127)."""
+    floor(x + 0.5) for x ≥ 0; the positive side saturates at 127). Summed with numpy's
+    pairwise float64 reduction, not BLAS (``np.dot``), whose result and speed depend on
+    its thread count."""
     q = points * np.float32(2.0 ** pos)
     np.floor(q + np.float32(0.5), out=q)
     np.minimum(q, np.float32(QMAX), out=q)
     q *= np.float32(2.0 ** -pos)
     q -= points
     q *= q
-    return float(q.sum(dtype=np.float64) if weights is None else np.dot(weights, q))
+    return float(q.sum(dtype=np.float64) if weights is None else (weights * q).sum())
 
 
 def _pick(points, weights, amax, method) -> int:

@@ -4,9 +4,13 @@
 arrives the range doubles by summing adjacent bin pairs; since a value v always lands in
 bin floor(v·B·2^-e) and floor(floor(a)/2) = floor(a/2), the counts are exactly those a
 single-shot histogram over the final range would give: the state does not depend on the
-order in which images arrive. ``ChannelMean`` accumulates per-channel means in exact
-fixed-point integers (2^-40 resolution), for the same reason. Memory per observer:
-B int64 counts, or C Python ints; nothing grows with the number of images.
+order in which images arrive, nor on how a tensor is cut into pieces. ``update`` uses the
+latter: it bins a tensor in blocks of ``HIST_BLOCK`` values that stay in the CPU cache
+(abs, max, scale, int32 cast and bincount on one block at a time, scratch reused), which
+is exactly the single-shot histogram and needs no tensor-sized temporaries. ``ChannelMean``
+accumulates per-channel means in exact fixed-point integers (2^-40 resolution), for the
+same reason. Memory per observer: B int64 counts, or C Python ints; nothing grows with the
+number of images.
 """
 
 from __future__ import annotations
@@ -16,6 +20,8 @@ import math
 import numpy as np
 
 MEAN_FRAC_BITS = 40
+HIST_BLOCK = 1 << 16        # values per histogram block: 256 KiB of float32 + 256 KiB of int32
+VAR_BLOCK = 1 << 16         # values per block of whole maps in ``spatial_variance_terms``
 
 
 class AbsHistogram:
@@ -45,28 +51,37 @@ class AbsHistogram:
 
     def update(self, x: np.ndarray, overwrite: bool = False) -> None:
         """Add the values of ``x``. ``overwrite=True`` lets it take |x| in place when ``x``
-        is a writable C-contiguous float32 array (one full-size copy fewer); the caller
+        is a writable C-contiguous float32 array (no scratch copy of the block); the caller
         must not read ``x`` afterwards."""
         a = np.asarray(x, dtype=np.float32)
-        if overwrite and a is x and a.flags.c_contiguous and a.flags.writeable:
-            a = a.reshape(-1)
-            np.abs(a, out=a)
-        else:
-            a = np.abs(a.ravel())
-        if a.size == 0:
+        in_place = overwrite and a is x and a.flags.c_contiguous and a.flags.writeable
+        flat = a.reshape(-1)
+        n = flat.size
+        if n == 0:
             return
-        self.count += a.size
-        m = float(a.max())
+        blk = min(HIST_BLOCK, n)
+        scratch = None if in_place else np.empty(blk, dtype=np.float32)
+        idx = np.empty(blk, dtype=np.int32)      # bins ≤ 2^31: the bin index fits
+        for s in range(0, n, blk):
+            c = flat[s:s + blk]
+            b = c if in_place else scratch[: c.size]
+            np.abs(c, out=b)
+            self._add_abs(b, idx[: c.size])
+
+    def _add_abs(self, b: np.ndarray, idx: np.ndarray) -> None:
+        """Add the |x| block ``b`` (float32, overwritten) using ``idx`` as int32 scratch."""
+        self.count += b.size
+        m = float(b.max())
         self.amax = max(self.amax, m)
         if m == 0.0 and self.exp is None:
-            self.zeros += a.size
+            self.zeros += b.size
             return
         if m > 0.0:
             need = math.frexp(m)[1]      # m < 2^need
             if self.exp is None or need > self.exp:
                 self._grow_to(need)
-        a *= np.float32(self.bins * 2.0 ** -self.exp)     # exact: a power of two
-        idx = a.astype(np.intp)                            # floor; < bins since a < 2^exp
+        b *= np.float32(self.bins * 2.0 ** -self.exp)     # exact: a power of two
+        np.copyto(idx, b, casting="unsafe")                # floor; < bins since b < 2^exp
         self.counts += np.bincount(idx, minlength=self.bins)
 
     def merged(self, other: "AbsHistogram") -> "AbsHistogram":
@@ -140,9 +155,25 @@ class ErrorMeter:
         return float(self.total) / max(self.n, 1) / 2.0 ** MEAN_FRAC_BITS
 
 
+def map_variances(a: np.ndarray) -> np.ndarray:
+    """``np.var(a, axis=(2, 3))`` for a C-contiguous (N, C, H, W) array, computed on blocks
+    of whole maps (≤ ``VAR_BLOCK`` values when a map is smaller) so that numpy's mean,
+    difference and square stay in cache. Each map's variance is numpy's own reduction over
+    that map's H·W contiguous values, so the result is bit-identical to the one-call form
+    (tests/calib/test_observers.py)."""
+    if a.ndim != 4 or not a.flags.c_contiguous:
+        return np.var(a, axis=(2, 3))
+    n, c, h, w = a.shape
+    step = max(1, VAR_BLOCK // max(h * w, 1))
+    if step >= c:
+        return np.var(a, axis=(2, 3))
+    parts = [np.var(a[i, c0:c0 + step], axis=(1, 2)) for i in range(n) for c0 in range(0, c, step)]
+    return np.concatenate(parts).reshape(n, c)
+
+
 def spatial_variance_terms(tensors: list[np.ndarray]) -> np.ndarray:
     """For each layer tensor A (N, C, H, W): mean over N and C of Var_{H,W}(A) (population).
 
-    Per-map variances in float32 (numpy's pairwise sums: ~1e-7 relative), averaged in
-    float64."""
-    return np.array([float(np.var(a, axis=(2, 3)).mean(dtype=np.float64)) for a in tensors])
+    Per-map variances in float32 (numpy's pairwise sums: ~1e-7 relative, ``map_variances``),
+    averaged in float64."""
+    return np.array([float(map_variances(a).mean(dtype=np.float64)) for a in tensors])

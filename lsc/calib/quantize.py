@@ -3,13 +3,17 @@ correct biases, optionally equalize. One entry point, ``quantize``.
 
 Passes over the data (each a forward per image through ORT with the needed tensors added as
 graph outputs; every reduction streams, see ``observers.py``). The float-model observation
-passes (1, 2) use ``observer_session``: ORT's basic graph optimizations (constant folding,
+passes (1, 2) use ``observer_chain.observer_session``: ORT's basic graph optimizations (constant folding,
 redundant-node elimination; a fusion never removes a tensor that is a graph output, so every
 tap is still produced; with BN already folded by ``lsc.passes.fold_batchnorm`` the taps are
 bit-identical to the unoptimized session's, tests/calib/test_stats_speed.py, otherwise equal
-up to float rounding) and no CPU memory arena (each intermediate is freed after its last
-reader, so peak RSS is the session plus one image's taps, which the statistics pass drops
-before the next forward). Passes over quantized models keep optimizations off.
+up to float rounding), no CPU memory arena (each intermediate is freed after its last
+reader) and no spinning of idle worker threads. Pass 2 runs it as an
+``observer_chain.ObserverChain``:
+consecutive sub-models of about ``SEGMENT_TAP_BYTES`` of taps each, so peak RSS is the
+sessions plus one segment's taps (plus the tensors later segments read), not one image's
+taps; the taps are bit-identical to the one-session ones (tests/calib/test_quantize.py).
+Passes over quantized models keep optimizations off.
 1. scoring (AVIS / k-center only): every pool candidate, float model, score layers only,
    plus the flat-frame forward for the positivity filter;
 2. statistics: every selected image, float model: |x| histograms of all quantization
@@ -34,9 +38,9 @@ from typing import Callable
 
 import numpy as np
 import onnx
-import onnxruntime as ort
 
 from lsc.calib import avis, bias_correction, equalization, fixpos, qdq, selection
+from lsc.calib.observer_chain import ObserverChain, observer_session
 from lsc.calib.observers import AbsHistogram, ChannelMean, ErrorMeter, spatial_variance_terms
 from lsc.calib.sources import CalibSource, content_key
 from lsc.errors import LscInputError
@@ -92,6 +96,44 @@ def _with_node_keys(model: onnx.ModelProto) -> onnx.ModelProto:
     return m
 
 
+_LARGE_INIT = 1024          # elements: float initializers this large are weights, not shapes
+
+
+def _infer_shapes(model: onnx.ModelProto) -> onnx.ModelProto:
+    """``onnx.shape_inference.infer_shapes(model)`` for a model the caller owns, in place:
+    inference runs on a copy without the large float initializers (declared as typed graph
+    inputs instead; no op reads a weight's values to infer a shape), and its value_info and
+    outputs are put back into ``model``. The full model is never serialized, parsed and
+    copied twice over (four model-size transients)."""
+    g = model.graph
+    floats = (onnx.TensorProto.FLOAT, onnx.TensorProto.FLOAT16, onnx.TensorProto.DOUBLE,
+              onnx.TensorProto.BFLOAT16)
+    sk = onnx.ModelProto()
+    sk.ir_version = model.ir_version
+    sk.opset_import.extend(model.opset_import)
+    sk.functions.extend(model.functions)
+    sg = sk.graph
+    sg.name = g.name
+    sg.node.extend(g.node)
+    sg.input.extend(g.input)
+    sg.output.extend(g.output)
+    sg.value_info.extend(g.value_info)
+    sg.sparse_initializer.extend(g.sparse_initializer)
+    declared = {v.name for v in g.input}
+    for t in g.initializer:
+        if t.data_type in floats and int(np.prod(t.dims, dtype=np.int64)) >= _LARGE_INIT:
+            if t.name not in declared:
+                sg.input.append(onnx.helper.make_tensor_value_info(t.name, t.data_type, t.dims))
+        else:
+            sg.initializer.append(t)
+    inferred = onnx.shape_inference.infer_shapes(sk)
+    del g.value_info[:]
+    g.value_info.extend(inferred.graph.value_info)
+    del g.output[:]
+    g.output.extend(inferred.graph.output)
+    return model
+
+
 def _runner(model: onnx.ModelProto, names: list[str], threads: int):
     sess = make_session(with_outputs(model, names), threads=threads)
     want = list(dict.fromkeys(names))
@@ -99,21 +141,6 @@ def _runner(model: onnx.ModelProto, names: list[str], threads: int):
     def run(feed):
         return dict(zip(want, sess.run(want, feed)))
     return run
-
-
-def observer_session(model: onnx.ModelProto, names: list[str], threads: int
-                     ) -> ort.InferenceSession:
-    """A CPU session over the FLOAT ``model`` with ``names`` tapped as graph outputs, for
-    observation only: ORT_ENABLE_BASIC and the CPU memory arena off (see the module doc).
-    Not for QDQ models (basic level includes QDQ rewrites)."""
-    opts = ort.SessionOptions()
-    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_BASIC
-    opts.intra_op_num_threads = threads
-    opts.inter_op_num_threads = 1
-    opts.enable_cpu_mem_arena = False
-    opts.log_severity_level = 3
-    data = with_outputs(model, names).SerializeToString()
-    return ort.InferenceSession(data, sess_options=opts, providers=["CPUExecutionProvider"])
 
 
 def _observer(model: onnx.ModelProto, names: list[str], threads: int):
@@ -190,20 +217,27 @@ def _statistics(model, plan, source, picked, cfg):
                  else [])
     layers = plan.score_layers() if cfg.method == "random" else []
     names = list(dict.fromkeys(plan.observed + convs_out))
-    run = _observer(model, names, _threads(cfg))
+    chain = ObserverChain(model, names, _threads(cfg))
     hists = {t: AbsHistogram(cfg.bins) for t in plan.observed}
     means = {t: ChannelMean() for t in convs_out}
+    layer_set = set(layers)
     scores = {}
-    inputs = {v.name for v in model.graph.input}     # never scribble on (a copy of) a feed
     for i, feed in source.iter_feeds(picked):
-        outs = run(feed)
-        for t, m in means.items():
-            m.update(outs[t])
+        terms = {}
+        for outs, shared in chain.stream(feed):
+            for t in list(outs):
+                if t in means:
+                    means[t].update(outs[t])
+                if t in layer_set:
+                    terms[t] = spatial_variance_terms([outs[t]])[0]
+                x = outs.pop(t)          # the histogram is the last reader: |x| in place
+                if t in hists:
+                    hists[t].update(x, overwrite=t not in shared)
+                del x
+            del outs                     # before the next segment allocates its taps
         if layers:
-            scores[i] = float(spatial_variance_terms([outs[t] for t in layers]).mean())
-        for t, h in hists.items():       # last reader: |x| is taken in place, then released
-            h.update(outs.pop(t), overwrite=t not in inputs)
-        del outs, feed                   # before the next forward allocates its taps
+            scores[i] = float(np.array([terms[t] for t in layers]).mean())
+        del feed
     return hists, {t: m.mean() for t, m in means.items()}, scores
 
 
@@ -254,7 +288,7 @@ def quantize(model: onnx.ModelProto, dpu_nodes: set[str], source: CalibSource,
     cfg.validate()
     say = log_fn or log.info
     t0 = time.perf_counter()
-    model = onnx.shape_inference.infer_shapes(_with_node_keys(model))
+    model = _infer_shapes(_with_node_keys(model))
     plan = qdq.plan(model, set(dpu_nodes))
     if not plan.observed:
         say("quantization: no DPU node, the model stays float")
@@ -271,10 +305,12 @@ def quantize(model: onnx.ModelProto, dpu_nodes: set[str], source: CalibSource,
     eval_idx = sorted(rest[: cfg.eval_samples] or sorted(picked, key=lambda i: keys[i])
                       [: cfg.eval_samples])
     eval_feeds = [f for _, f in source.iter_feeds(eval_idx)]
-    ref_sess = make_session(model, threads=_threads(cfg))
-    out_names = [o.name for o in model.graph.output]
-    ref_outputs = [dict(zip(out_names, ref_sess.run(out_names, f))) for f in eval_feeds]
-    del ref_sess
+    ref_outputs = []
+    if eval_feeds:
+        ref_sess = make_session(model, threads=_threads(cfg))
+        out_names = [o.name for o in model.graph.output]
+        ref_outputs = [dict(zip(out_names, ref_sess.run(out_names, f))) for f in eval_feeds]
+        del ref_sess
 
     eq_stats = {"mode": cfg.equalization, "applied": False, "pairs": []}
     pairs = equalization.find_pairs(model, plan.dpu_nodes) if cfg.equalization != "off" else []
