@@ -8,10 +8,12 @@ import math
 
 import numpy as np
 import onnx
+import onnx.numpy_helper
 import pytest
 import torch
 
 from lsc.data.lunar import write_dataset
+from lsc.errors import LscInputError
 from lsc.models.init import single_thread
 from lsc.models.training.assigner import TaskAlignedAssigner
 from lsc.models.training.boxes import anchor_grid, bbox_ciou
@@ -232,3 +234,29 @@ def test_train_tiny_run_logs_checkpoints_resumes_and_exports(tmp_path):
     assert summary["onnx"]["bytes"] == (tmp_path / "run" / "model.onnx").stat().st_size
     assert set(summary["test"]) >= {"mask_map50_95", "mask_map50"}
     assert build_model(cfg).attention == "additive"
+
+
+def _conv_weights(path) -> dict:
+    m = onnx.load(str(path))
+    convs = {n.input[1] for n in m.graph.node if n.op_type == "Conv"}
+    return {t.name: onnx.numpy_helper.to_array(t) for t in m.graph.initializer if t.name in convs}
+
+
+def test_init_weights_warm_starts_from_a_checkpoint(tmp_path):
+    base = dict(imgsz=64, epochs=1, batch=4, train_images=4, val_images=2, test_images=0, width=0.0625,
+                val_every=1, threads=1, min_warmup_iters=1)
+    first = train(TrainConfig(out=str(tmp_path / "a"), seed=3, **base), log=lambda s: None)
+    msgs = []
+    # lr0 ~ 0 and a spent time limit: one batch, so the exported EMA is the loaded weights
+    second = train(TrainConfig(out=str(tmp_path / "b"), seed=5, lr0=1e-12, time_limit_min=1e-6,
+                               init_weights=str(tmp_path / "a" / "best.pt"), **base), log=msgs.append)
+    fresh = train(TrainConfig(out=str(tmp_path / "c"), seed=5, lr0=1e-12, time_limit_min=1e-6, **base),
+                  log=lambda s: None)
+    assert any(m.startswith("initialized weights from") for m in msgs)
+    a, b, c = _conv_weights(first), _conv_weights(second), _conv_weights(fresh)
+    assert a.keys() == b.keys() == c.keys() and a
+    assert all(np.allclose(a[k], b[k], rtol=0, atol=1e-6) for k in a)
+    assert not all(np.allclose(a[k], c[k], rtol=0, atol=1e-3) for k in a)
+    with pytest.raises(LscInputError, match="--init-weights: no checkpoint"):
+        train(TrainConfig(out=str(tmp_path / "d"), init_weights=str(tmp_path / "nope.pt"), **base),
+              log=lambda s: None)

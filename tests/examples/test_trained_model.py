@@ -1,0 +1,55 @@
+"""The checked-in trained lunar model learned: its FP32 mask mAP on the synthetic test split.
+
+Scored the way ``lsc eval`` scores (``lsc.compiler.evaluate``: test split of data seed 0,
+RGB / 255 feeds, YoloSegPostprocessor conf 0.001 / IoU 0.7 / 100 detections, COCO mask
+mAP), on the first ``FRAMES`` test frames in ONNX Runtime with optimizations off.
+Measured when the model was checked in (21 epochs; examples/models/README.md): mask
+mAP50-95 0.338, mAP50 0.601, instances of >= 256 px 0.610 on these 20 frames (0.315 /
+0.58 on the 100-frame split). The floors sit just below, above the preliminary 8-epoch
+model (0.295 / 0.571 on these frames) and far above an untrained or broken one (~0.0).
+"""
+
+from pathlib import Path
+
+import onnx
+import pytest
+
+from lsc.compiler.evaluate import _Scorer, lunar_test_split
+from lsc.ir.ort import make_session
+
+MODEL = Path(__file__).resolve().parents[2] / "examples" / "models" / "yolov8n_seg_lunar_trained_256.onnx"
+FRAMES = 20
+MAP50_95_FLOOR = 0.32
+MAP50_FLOOR = 0.58
+LARGE_MAP50_95_FLOOR = 0.55     # instances of >= 256 px (lsc.compiler.evaluate.AREA_RANGES)
+
+
+@pytest.fixture(scope="module")
+def scored():
+    sess = make_session(str(MODEL), threads=1)
+    name = sess.get_inputs()[0].name
+    images, gts, _, _ = lunar_test_split(FRAMES, (256, 256), data_seed=0)
+    scorer = _Scorer(name, ("output0", "output1"), images, gts, keep=0)
+    outs = [o.name for o in sess.get_outputs()]
+    metrics, _ = scorer.score(lambda feed: dict(zip(outs, sess.run(None, feed))))
+    return metrics
+
+
+def test_trained_model_contract():
+    assert MODEL.stat().st_size <= 20 * 1024 * 1024
+    m = onnx.load(str(MODEL))
+    dims = lambda v: [d.dim_value for d in v.type.tensor_type.shape.dim]  # noqa: E731
+    assert [dims(i) for i in m.graph.input] == [[1, 3, 256, 256]]
+    assert {o.name: dims(o) for o in m.graph.output} == {"output0": [1, 38, 1344],
+                                                        "output1": [1, 32, 64, 64]}
+    # DPU-ready form: HardSwish activations, additive attention (no Sigmoid gates, no
+    # SiLU); the one Sigmoid is the class-score head.
+    ops = [n.op_type for n in m.graph.node]
+    assert ops.count("HardSwish") >= 60 and ops.count("Sigmoid") == 1
+
+
+def test_trained_model_mask_map(scored):
+    assert scored["map50_95"] >= MAP50_95_FLOOR, scored
+    assert scored["map50"] >= MAP50_FLOOR, scored
+    assert scored["by_area"]["area>=256"]["map50_95"] >= LARGE_MAP50_95_FLOOR, scored
+    assert scored["num_matched"] > 0
