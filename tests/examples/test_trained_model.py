@@ -1,12 +1,12 @@
 """The checked-in trained lunar model learned: its FP32 mask mAP on the synthetic test split.
 
 Scored the way ``lsc eval`` scores (``lsc.compiler.evaluate``: test split of data seed 0,
-RGB / 255 feeds, YoloSegPostprocessor conf 0.001 / IoU 0.7 / 100 detections, COCO mask
-mAP), on the first ``FRAMES`` test frames in ONNX Runtime with optimizations off.
-Measured when the model was checked in (21 epochs; examples/models/README.md): mask
-mAP50-95 0.338, mAP50 0.601, instances of >= 256 px 0.610 on these 20 frames (0.315 /
-0.58 on the 100-frame split). The floors sit just below, above the preliminary 8-epoch
-model (0.295 / 0.571 on these frames) and far above an untrained or broken one (~0.0).
+RGB / 255 feeds, YoloSegPostprocessor conf 0.001 / IoU 0.7 / 100 detections / native
+masks, COCO mask mAP), on the first ``FRAMES`` test frames in ONNX Runtime with
+optimizations off. Measured when the model was checked in (21 epochs; examples/models/
+README.md): mask mAP50-95 0.527, mAP50 0.844, instances of >= 256 px 0.706 on these 20
+frames (0.496 / 0.805 on the 100-frame split). The floors sit just below, and far above
+an untrained or broken model (~0.0) or proto-resolution masks (0.338 on these frames).
 """
 
 from pathlib import Path
@@ -19,9 +19,9 @@ from lsc.ir.ort import make_session
 
 MODEL = Path(__file__).resolve().parents[2] / "examples" / "models" / "yolov8n_seg_lunar_trained_256.onnx"
 FRAMES = 20
-MAP50_95_FLOOR = 0.32
-MAP50_FLOOR = 0.58
-LARGE_MAP50_95_FLOOR = 0.55     # instances of >= 256 px (lsc.compiler.evaluate.AREA_RANGES)
+MAP50_95_FLOOR = 0.50
+MAP50_FLOOR = 0.82
+LARGE_MAP50_95_FLOOR = 0.68     # instances of >= 256 px (lsc.compiler.evaluate.AREA_RANGES)
 
 
 @pytest.fixture(scope="module")

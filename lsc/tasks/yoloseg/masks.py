@@ -1,13 +1,33 @@
 """Instance-mask reconstruction from YOLO-seg prototypes, on preallocated buffers.
 
-Math (the definition; ``reference.py`` spells it out over whole frames): for detection i
-with coefficients c_i (nm,) and prototypes P (nm, ph, pw),
+Two definitions (``reference.py`` spells both out over whole frames). For detection i with
+coefficients c_i (nm,), prototypes P (nm, ph, pw) and box (x1, y1, x2, y2) in input pixels:
+
+``mode="native"`` (the default; ultralytics' ``process_mask_native`` / ``retina_masks``):
+
+    logit_i = c_i . P                                          at proto resolution
+    up_i    = bilinear resize of logit_i to (H, W)             (cv2.INTER_LINEAR, half-pixel centres)
+    mask_i[y, x] = up_i[y, x] > 0  and  x1 <= x < x2  and  y1 <= y < y2   (integer pixel indices)
+
+i.e. sigmoid(up_i) > 0.5, cropped at input resolution. Windowed when H = r_y ph and
+W = r_x pw with r powers of two: the output rectangle is x in [ceil(x1), ceil(x2)) clipped
+to the frame (likewise y); output row y = q r + m reads proto rows floor((y + 0.5) / r - 0.5)
+and the next one, both in [q - 1, q + 1], so the proto window [y0 // r - 1, (y1 - 1) // r + 2)
+(clipped) resized by exactly r gives the rectangle's pixels bit-identically to resizing the
+whole frame (same fractional weights; where the window is clipped at the frame edge, both
+replicate the same border row).
+
+``mode="proto"`` (ultralytics' ``process_mask``, cropping at proto resolution):
 
     prob_i = sigmoid(c_i . P)                                  at proto resolution
     crop   : prob_i[y, x] = 0 unless y1' <= y < y2' and x1' <= x < x2'
              with the box scaled to proto pixels, x' = x * float32(pw / W), y' = y * float32(ph / H)
     up_i   = bilinear resize of prob_i to (H, W)               (cv2.INTER_LINEAR, half-pixel centres)
     mask_i = up_i > 0.5
+
+Cropping at proto resolution rounds each box to 4-pixel steps before the resize blurs it:
+small instances lose most of their mask (on the lunar test split, instances under 64 px
+score mask mAP50-95 0.005 this way and 0.09 natively; all instances 0.315 vs 0.496).
 
 Only the box matters: outside the crop the probability is exactly 0, so the work is done on
 a window. Integer pixels with y1' <= y < y2' are y in [ceil(y1'), ceil(y2')), clipped to the
@@ -41,10 +61,17 @@ def _pow2_ratio(big: int, small: int) -> int:
     return r if r & (r - 1) == 0 else 0
 
 
+MASK_MODES = ("native", "proto")
+
+
 class MaskAssembler:
     """Builds ``masks[:k]`` (bool, input resolution) for k detections, reusing all memory."""
 
-    def __init__(self, input_hw: tuple[int, int], proto_hw: tuple[int, int], num_masks: int, max_det: int) -> None:
+    def __init__(self, input_hw: tuple[int, int], proto_hw: tuple[int, int], num_masks: int, max_det: int,
+                 mode: str = "native") -> None:
+        if mode not in MASK_MODES:
+            raise LscInputError(f"mask mode must be one of {MASK_MODES}, got {mode!r}")
+        self.mode = mode
         H, W = (int(v) for v in input_hw)
         ph, pw = (int(v) for v in proto_hw)
         if min(H, W, ph, pw, num_masks, max_det) < 1:
@@ -66,6 +93,7 @@ class MaskAssembler:
         self._bi = np.zeros(4 * self.max_det, dtype=np.int64)
         self._half = np.float32(0.5)
         self._one = np.float32(1.0)
+        self._zero = np.float32(0.0)
 
     def crop_bounds(self, boxes: np.ndarray, k: int) -> np.ndarray:
         """(4, k) int64 rows x0, y0, x1, y1: the crop is [y0, y1) x [x0, x1) in proto pixels."""
@@ -90,9 +118,66 @@ class MaskAssembler:
         """
         if k > self.max_det:
             raise LscInputError(f"{k} detections exceed max_det {self.max_det}")
-        masks, dirty = self.masks, self._dirty
         if k == 0:
-            return masks[:0]
+            return self.masks[:0]
+        if self.mode == "native":
+            return self._run_native(protos, coeffs, boxes, k)
+        return self._run_proto(protos, coeffs, boxes, k)
+
+    def output_bounds(self, boxes: np.ndarray, k: int) -> np.ndarray:
+        """(4, k) int64 rows x0, y0, x1, y1: the native crop [y0, y1) x [x0, x1) in input pixels."""
+        bf = self._bf[: 4 * k].reshape(4, k)
+        lim = (self.W, self.H, self.W, self.H)
+        for c in range(4):
+            row = bf[c]
+            np.ceil(boxes[:k, c], out=row)
+            np.fmax(row, 0.0, out=row)
+            np.fmin(row, lim[c], out=row)
+        bi = self._bi[: 4 * k].reshape(4, k)
+        np.copyto(bi, bf, casting="unsafe")
+        return bi
+
+    def _clear(self, plane: np.ndarray, i: int, keep: tuple[int, int, int, int]) -> None:
+        """Reset slot i's last written rectangle unless ``keep`` (Y0, Y1, X0, X1) covers it."""
+        dirty = self._dirty
+        oy0, oy1, ox0, ox1 = dirty.item(i, 0), dirty.item(i, 1), dirty.item(i, 2), dirty.item(i, 3)
+        Y0, Y1, X0, X1 = keep
+        if oy1 > oy0 and not (Y0 <= oy0 and oy1 <= Y1 and X0 <= ox0 and ox1 <= X1):
+            plane[oy0:oy1, ox0:ox1] = False
+        dirty[i, 0], dirty[i, 1], dirty[i, 2], dirty[i, 3] = Y0, Y1, X0, X1
+
+    def _run_native(self, protos: np.ndarray, coeffs: np.ndarray, boxes: np.ndarray, k: int) -> np.ndarray:
+        masks = self.masks
+        bi = self.output_bounds(boxes, k)
+        ph, pw, H, W = self.ph, self.pw, self.H, self.W
+        ry, rx = self.ry, self.rx
+        for i in range(k):
+            x0, y0, x1, y1 = bi.item(0, i), bi.item(1, i), bi.item(2, i), bi.item(3, i)
+            plane = masks[i]
+            if y1 <= y0 or x1 <= x0:  # empty crop: an all-false mask
+                self._clear(plane, i, (0, 0, 0, 0))
+                continue
+            if self.windowed:
+                a, b = max(y0 // ry - 1, 0), min((y1 - 1) // ry + 2, ph)
+                c, d = max(x0 // rx - 1, 0), min((x1 - 1) // rx + 2, pw)
+                Y0, X0 = a * ry, c * rx
+                uh, uw = (b - a) * ry, (d - c) * rx
+            else:
+                a, b, c, d = 0, ph, 0, pw
+                Y0, X0, uh, uw = 0, 0, H, W
+            wh, ww = b - a, d - c
+            win = self._win[: wh * ww].reshape(wh, ww)
+            np.matmul(coeffs[i], protos[:, a:b, c:d].transpose(1, 0, 2), out=win)
+            up = self._up[: uh * uw].reshape(uh, uw)
+            cv2.resize(win, (uw, uh), dst=up, interpolation=cv2.INTER_LINEAR)
+            self._clear(plane, i, (y0, y1, x0, x1))
+            binw = self._bin[: uh * uw].reshape(uh, uw)
+            np.greater(up, self._zero, out=binw)
+            np.copyto(plane[y0:y1, x0:x1], binw[y0 - Y0 : y1 - Y0, x0 - X0 : x1 - X0])
+        return masks[:k]
+
+    def _run_proto(self, protos: np.ndarray, coeffs: np.ndarray, boxes: np.ndarray, k: int) -> np.ndarray:
+        masks, dirty = self.masks, self._dirty
         bi = self.crop_bounds(boxes, k)
         ph, pw, H, W = self.ph, self.pw, self.H, self.W
         ry, rx = self.ry, self.rx

@@ -17,11 +17,11 @@ Pipeline (ultralytics ``non_max_suppression`` + ``process_mask``, single label p
    in-place ``partition`` + ``sort`` gives exactly the stable order without allocating.
 3. Boxes ``x1 = cx - w/2 ...``; class = first argmax over the class scores.
 4. Exact greedy class-aware NMS (``nms.GreedyNMS``), at most ``max_det`` kept, best first.
-5. Masks (``masks.MaskAssembler``): sigmoid(coefficients . prototypes), cropped to the box
-   at proto resolution, bilinear upsampling to the input size, > 0.5 (ultralytics 8.0's
-   ``process_mask``; later versions upsample the cropped logits and threshold at 0, which
-   can differ on pixels whose neighbouring prototype values straddle the threshold and
-   along the box edge).
+5. Masks (``masks.MaskAssembler``), ``mask_mode="native"`` (default): coefficients .
+   prototypes, bilinear upsampling of the logits to the input size, > 0, cropped to the box
+   at input resolution (ultralytics' ``process_mask_native``); ``mask_mode="proto"``:
+   sigmoid, cropped at proto resolution, upsampled, > 0.5 (``process_mask``). Cropping at
+   proto resolution costs small instances most of their mask: masks.py has the figures.
 
 Determinism: no randomness, unique sort keys, fixed loop order. Memory: every buffer is
 sized at construction from A, ``max_candidates`` and ``max_det``; a frame with float32,
@@ -80,6 +80,7 @@ class YoloSegPostprocessor:
         max_candidates: int | None = None,
         num_anchors: int | None = None,
         nms_matrix_limit: int = 512,
+        mask_mode: str = "native",
     ) -> None:
         H, W = (int(v) for v in input_hw)
         if H < 1 or W < 1:
@@ -105,7 +106,8 @@ class YoloSegPostprocessor:
         M, nc, nm, D = self.max_candidates, self.num_classes, self.num_masks, self.max_det
 
         self._nms = GreedyNMS(M, D, iou_thres, matrix_limit=nms_matrix_limit)
-        self._masks = MaskAssembler((H, W), self.proto_hw, nm, D)
+        self._masks = MaskAssembler((H, W), self.proto_hw, nm, D, mode=mask_mode)
+        self.mask_mode = mask_mode
         # per anchor
         self._conf = np.zeros(A, dtype=np.float32)
         self._conf_bits = self._conf.view(np.int32)

@@ -1,8 +1,9 @@
 """The straightforward YOLOv8-seg post-processing: the executable definition and the baseline.
 
 Written the obvious way over whole arrays (it allocates freely): transpose, threshold,
-``xywh -> xyxy``, NMS, then every mask at full prototype resolution, cropped, resized to
-the input frame with one ``cv2.resize`` per mask, thresholded. ``YoloSegPostprocessor``
+``xywh -> xyxy``, NMS, then every mask at full prototype resolution, resized to the input
+frame with one ``cv2.resize`` per mask, thresholded and cropped (``mode="native"``; or
+cropped at proto resolution before the resize, ``mode="proto"``). ``YoloSegPostprocessor``
 must produce the same detections; the benchmark times both on the same raw outputs.
 
 ``nms="cv2"`` uses ``cv2.dnn.NMSBoxesBatched`` (float64 rectangles ``x, y, w, h``, stable
@@ -62,11 +63,25 @@ def sigmoid(x: np.ndarray) -> np.ndarray:
         return np.float32(1.0) / (np.float32(1.0) + np.exp(-x))
 
 
-def reference_masks(protos: np.ndarray, coeffs: np.ndarray, boxes_xyxy: np.ndarray, input_hw, return_prob: bool = False):
-    """Masks (n, H, W) bool: sigmoid(coeffs @ protos), crop at proto res, resize each, > 0.5."""
+def reference_masks(protos: np.ndarray, coeffs: np.ndarray, boxes_xyxy: np.ndarray, input_hw, return_prob: bool = False,
+                    mode: str = "native"):
+    """Masks (n, H, W) bool. ``native``: coeffs @ protos resized to the input, > 0, crop to the
+    box at input resolution (``return_prob`` gives the resized logits). ``proto``: sigmoid,
+    crop at proto resolution, resize each, > 0.5 (``return_prob`` gives the probabilities)."""
     nm, ph, pw = protos.shape
     H, W = input_hw
     n = coeffs.shape[0]
+    if mode == "native":
+        logit = (coeffs @ protos.reshape(nm, -1)).reshape(n, ph, pw)
+        up = (np.stack([cv2.resize(p, (W, H), interpolation=cv2.INTER_LINEAR) for p in logit]) if n
+              else np.zeros((0, H, W), np.float32))
+        b = np.asarray(boxes_xyxy, dtype=np.float32)
+        c = np.arange(W, dtype=np.float32)[None, None, :]
+        r = np.arange(H, dtype=np.float32)[None, :, None]
+        inside = ((c >= b[:, 0, None, None]) & (c < b[:, 2, None, None])
+                  & (r >= b[:, 1, None, None]) & (r < b[:, 3, None, None]))
+        masks = (up > 0) & inside
+        return (masks, up) if return_prob else masks
     prob = sigmoid((coeffs @ protos.reshape(nm, -1)).reshape(n, ph, pw))
     b = np.asarray(boxes_xyxy, dtype=np.float32)
     rx, ry = np.float32(pw / W), np.float32(ph / H)
@@ -81,7 +96,7 @@ def reference_masks(protos: np.ndarray, coeffs: np.ndarray, boxes_xyxy: np.ndarr
 
 
 def reference_postprocess(output0, output1, input_hw, num_classes: int, conf_thres=0.25, iou_thres=0.7,
-                          max_det=100, max_candidates=30000, nms: str = "cv2") -> Detections:
+                          max_det=100, max_candidates=30000, nms: str = "cv2", mask_mode: str = "native") -> Detections:
     """The whole pipeline the straightforward way (see the module docstring)."""
     pred = np.asarray(output0, dtype=np.float32)[0].T  # (A, C)
     protos = np.asarray(output1, dtype=np.float32)[0]
@@ -101,5 +116,5 @@ def reference_postprocess(output0, output1, input_hw, num_classes: int, conf_thr
         keep = greedy_nms_loop(boxes, scores, classes, iou_thres)
     keep = keep[:max_det]
     coeffs = np.ascontiguousarray(p[keep, 4 + nc :])
-    masks = reference_masks(protos, coeffs, boxes[keep], input_hw)
+    masks = reference_masks(protos, coeffs, boxes[keep], input_hw, mode=mask_mode)
     return Detections(boxes[keep], scores[keep], classes[keep], masks)

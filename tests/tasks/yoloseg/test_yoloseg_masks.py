@@ -6,6 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
+from lsc.errors import LscInputError
 from lsc.tasks.yoloseg.masks import MaskAssembler
 from lsc.tasks.yoloseg.reference import reference_masks
 
@@ -23,23 +24,48 @@ def case(rng, input_hw, proto_hw, n, nm=8):
     return protos, coeffs, boxes
 
 
-def assert_masks_equal(ours, protos, coeffs, boxes, input_hw):
-    ref, prob = reference_masks(protos, coeffs, boxes, input_hw, return_prob=True)
+def assert_masks_equal(ours, protos, coeffs, boxes, input_hw, mode="native"):
+    ref, prob = reference_masks(protos, coeffs, boxes, input_hw, return_prob=True, mode=mode)
     diff = ours != ref
     # float32 matmul order may differ from the full-frame GEMM: allow flips only on the edge
-    assert not np.any(diff & (np.abs(prob - 0.5) > 1e-5))
+    edge = 0.0 if mode == "native" else 0.5
+    assert not np.any(diff & (np.abs(prob - edge) > 1e-5))
     assert diff.sum() <= 2
 
 
-@pytest.mark.parametrize("input_hw,proto_hw", [((64, 64), (16, 16)), ((96, 128), (24, 32)), ((64, 96), (8, 24)), ((96, 96), (32, 32)), ((60, 100), (16, 20))])
-def test_matches_reference(input_hw, proto_hw):
+SIZES = [((64, 64), (16, 16)), ((96, 128), (24, 32)), ((64, 96), (8, 24)), ((96, 96), (32, 32)), ((60, 100), (16, 20))]
+
+
+@pytest.mark.parametrize("mode", ["native", "proto"])
+@pytest.mark.parametrize("input_hw,proto_hw", SIZES)
+def test_matches_reference(input_hw, proto_hw, mode):
     rng = np.random.default_rng(sum(input_hw) + sum(proto_hw))
-    asm = MaskAssembler(input_hw, proto_hw, 8, 40)
+    asm = MaskAssembler(input_hw, proto_hw, 8, 40, mode=mode)
     for _ in range(3):  # reuse of slots: stale pixels from the previous frame must be cleared
         protos, coeffs, boxes = case(rng, input_hw, proto_hw, int(rng.integers(2, 40)))
         ours = asm.run(protos, coeffs, boxes, len(boxes))
         assert ours.shape == (len(boxes),) + input_hw and ours.dtype == bool
-        assert_masks_equal(ours, protos, coeffs, boxes, input_hw)
+        assert_masks_equal(ours, protos, coeffs, boxes, input_hw, mode)
+
+
+def test_native_and_proto_modes_differ_and_native_crops_at_input_resolution():
+    rng = np.random.default_rng(7)
+    protos = rng.normal(0, 1, size=(8, 16, 16)).astype(np.float32)
+    coeffs = np.zeros((1, 8), np.float32)
+    protos[0] = 5.0  # every logit positive: the mask is exactly the box's pixels
+    coeffs[0, 0] = 1.0
+    box = np.array([[5.2, 9.0, 13.0, 22.5]], np.float32)  # not on the 4-pixel proto grid
+    nat = MaskAssembler((64, 64), (16, 16), 8, 1, mode="native").run(protos, coeffs, box, 1)[0]
+    want = np.zeros((64, 64), bool)
+    want[9:23, 6:13] = True  # integer pixels with x1 <= x < x2, y1 <= y < y2
+    np.testing.assert_array_equal(nat, want)
+    pro = MaskAssembler((64, 64), (16, 16), 8, 1, mode="proto").run(protos, coeffs, box, 1)[0]
+    assert (pro != want).any()  # the proto crop rounds the box to 4-pixel steps
+
+
+def test_unknown_mode_is_rejected():
+    with pytest.raises(LscInputError, match="mask mode"):
+        MaskAssembler((64, 64), (16, 16), 4, 2, mode="retina")
 
 
 def test_windowed_only_for_power_of_two_ratios():
