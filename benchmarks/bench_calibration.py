@@ -7,7 +7,8 @@ RSS (VmHWM), one after the other in this run:
 - ``ort``: quantize_static, QDQ, MinMax, per-tensor, symmetric int8 (its defaults otherwise);
 - ``lsc-matched``: lsc with the same work: K images, one statistics pass, no selection
   scoring, no bias correction, no equalization (``--calib-method random`` over a pool of K);
-- ``lsc-default``: lsc as ``lsc compile`` runs it: AVIS over the pool, MinMSE, bias
+- ``lsc-default``: lsc as ``lsc compile`` runs it: DEFAULT_CALIB_METHOD (k-center) selection
+  over the pool, MinMSE, bias
   correction (with its held-out guard), equalization auto, evaluation on 8 candidates.
 
 ``--sizes`` repeats lsc-matched and lsc-default at several K for the flatness of peak RSS.
@@ -74,7 +75,8 @@ def _child(args) -> None:
             cfg = QuantConfig(size=args.k, method="random", bias_correction=False,
                               equalization="off", eval_samples=0)
         else:
-            cfg = QuantConfig(size=args.k, method="avis")
+            from lsc.compiler.driver import DEFAULT_CALIB_METHOD
+            cfg = QuantConfig(size=args.k, method=DEFAULT_CALIB_METHOD)
         res = quantize(model, dpu, src, cfg)
         out = work / f"{args.label or args.child}_k{args.k}.onnx"
         onnx.save(res.model, str(out))
