@@ -31,8 +31,9 @@ Per backend b and row r (means over the row's seeds), with m = mask mAP50-95::
 Test split: image i is ``generate_scene(*scene_spec(data_seed, 'test', i))`` at the model's
 input size, exactly the ``test`` split of ``lsc data lunar --seed data_seed``; feeds are RGB
 / 255 as float32 (1, 3, H, W). Post-processing: ``YoloSegPostprocessor`` with conf 0.001,
-IoU 0.7, max_det 100 (the mAP setting); metrics ``evaluate_masks`` (COCO mask mAP50-95,
-mAP50, mean matched IoU). Masks are kept bit-packed between inference and scoring (1 bit per
+IoU 0.7, max_det 100 (the mAP setting), native (input-resolution) masks; metrics
+``evaluate_masks`` (COCO mask mAP50-95, mAP50, mean matched IoU, plus ``per_class_ap`` and
+``by_area`` for the ``AREA_RANGES`` size buckets, COCO's area-range rules). Masks are kept bit-packed between inference and scoring (1 bit per
 pixel), so memory is about count * (max_det + objects) * H * W / 8 bytes per configuration.
 
 Outputs in ``out_dir``: ``eval.json``, ``eval.md`` (``format_table``) and
