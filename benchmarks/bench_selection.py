@@ -70,7 +70,7 @@ sys.path.insert(0, str(ROOT))  # run from a checkout without installing
 
 from lsc.backends.ort.backend import OrtBackend  # noqa: E402
 from lsc.calib.observers import ErrorMeter  # noqa: E402
-from lsc.compiler.evaluate import _Scorer, lunar_test_split  # noqa: E402
+from lsc.compiler.evaluate import _Scorer, lunar_test_split, parse_names  # noqa: E402
 from lsc.errors import LscInputError  # noqa: E402
 
 PEER_CHILD = ROOT / "benchmarks" / "peers" / "quantize_peer.py"
@@ -389,11 +389,8 @@ def _versions(configs: list[dict]) -> dict:
 # --- main ----------------------------------------------------------------------------------
 
 def _names(text: str, allowed, flag: str) -> tuple[str, ...]:
-    vals = tuple(dict.fromkeys(t.strip() for t in text.split(",") if t.strip()))
-    bad = [v for v in vals if v not in allowed]
-    if bad:
-        raise LscInputError(f"{flag}: unknown {bad}; choose from {', '.join(allowed)}")
-    return vals
+    """``parse_names``, except that an empty list is allowed (``--peers ""``: none)."""
+    return parse_names(text, allowed, flag) if text.strip() else ()
 
 
 def parse_args(argv=None):
@@ -421,9 +418,9 @@ def parse_args(argv=None):
                     help="development settings: N=16, K=8, 10 test images, seeds 0,1")
     a = ap.parse_args(argv)
     q = a.quick
-    a.pool = a.pool or (16 if q else 64)
-    a.size = a.size or (8 if q else 32)
-    a.test_count = a.test_count or (10 if q else 100)
+    a.pool = (16 if q else 64) if a.pool is None else a.pool
+    a.size = (8 if q else 32) if a.size is None else a.size
+    a.test_count = (10 if q else 100) if a.test_count is None else a.test_count
     a.seeds = tuple(int(s) for s in (a.seeds or ("0,1" if q else "0,1,2,3,4")).split(",") if s)
     if not 1 <= a.size <= a.pool or a.test_count < 1 or not a.seeds:
         raise LscInputError("need 1 <= --size <= --pool, --test-count >= 1 and one seed at least")
@@ -482,7 +479,7 @@ def main(argv=None) -> int:
         # The sets the peers reuse; the selection precedes BC / CLE, so every cell of one
         # (method, seed) must have picked the same images (checked and recorded).
         sets = {}
-        for s in a.peer_sets:
+        for s in (a.peer_sets if a.peers else ()):
             method, seed = ("avis", a.seeds[0]) if s == "avis" else ("random", a.seeds[0])
             cells = [c for c in configs if c["method"] == method and c["seed"] == seed]
             same = all(c["selected"] == cells[0]["selected"] for c in cells)

@@ -18,7 +18,7 @@ import numpy as np
 import onnx
 import onnxruntime as ort
 
-from lsc.ir.graph import value_dtypes, value_shapes
+from lsc.ir.graph import model_like, value_dtypes, value_shapes
 from lsc.ir.ort import with_outputs
 
 
@@ -169,11 +169,7 @@ def _segments(model: onnx.ModelProto, parts: list[list], taps: set[str], threads
         mine_taps = [t for t in produced[k] if t in taps]
         carry = [t for t in produced[k] if t in later[k]]
         outputs = mine_taps + [t for t in carry if t not in set(mine_taps)]
-        m = onnx.ModelProto()
-        m.ir_version = model.ir_version
-        m.opset_import.extend(model.opset_import)
-        m.functions.extend(model.functions)
-        m.graph.name = f"{g.name}_segment{k}"
+        m = model_like(model, f"{g.name}_segment{k}")
         m.graph.node.extend(p)
         used = dict.fromkeys(i for n in p for i in n.input if i in inits)
         m.graph.initializer.extend(inits[i] for i in used)

@@ -44,6 +44,7 @@ from lsc.calib.observer_chain import ObserverChain, observer_session
 from lsc.calib.observers import AbsHistogram, ChannelMean, ErrorMeter, spatial_variance_terms
 from lsc.calib.sources import CalibSource, content_key
 from lsc.errors import LscInputError
+from lsc.ir.graph import model_like
 from lsc.ir.ort import make_session, with_outputs
 
 log = logging.getLogger("lsc.calib")
@@ -108,12 +109,8 @@ def _infer_shapes(model: onnx.ModelProto) -> onnx.ModelProto:
     g = model.graph
     floats = (onnx.TensorProto.FLOAT, onnx.TensorProto.FLOAT16, onnx.TensorProto.DOUBLE,
               onnx.TensorProto.BFLOAT16)
-    sk = onnx.ModelProto()
-    sk.ir_version = model.ir_version
-    sk.opset_import.extend(model.opset_import)
-    sk.functions.extend(model.functions)
+    sk = model_like(model, g.name)
     sg = sk.graph
-    sg.name = g.name
     sg.node.extend(g.node)
     sg.input.extend(g.input)
     sg.output.extend(g.output)

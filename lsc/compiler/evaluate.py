@@ -33,8 +33,8 @@ input size, exactly the ``test`` split of ``lsc data lunar --seed data_seed``; f
 / 255 as float32 (1, 3, H, W). Post-processing: ``YoloSegPostprocessor`` with conf 0.001,
 IoU 0.7, max_det 100 (the mAP setting), native (input-resolution) masks; metrics
 ``evaluate_masks`` (COCO mask mAP50-95, mAP50, mean matched IoU, plus ``per_class_ap`` and
-``by_area`` for the ``AREA_RANGES`` size buckets, COCO's area-range rules). Masks are kept bit-packed between inference and scoring (1 bit per
-pixel), so memory is about count * (max_det + objects) * H * W / 8 bytes per configuration.
+``by_area`` for the ``AREA_RANGES`` size buckets, COCO's area-range rules). Masks are kept
+bit-packed between inference and scoring (1 bit per pixel), so memory is about count * (max_det + objects) * H * W / 8 bytes per configuration.
 
 Outputs in ``out_dir``: ``eval.json``, ``eval.md`` (``format_table``) and
 ``predictions_lowlight.png``: the darkest test frame (lowest mean pixel value) of a

@@ -159,6 +159,17 @@ def _outer_refs(g: onnx.GraphProto) -> Iterable[str]:
                 yield inp
 
 
+def model_like(model: onnx.ModelProto, graph_name: str) -> onnx.ModelProto:
+    """An empty model with ``model``'s IR version, opset imports and functions, its graph
+    named ``graph_name``: the shell for a sub-model or a stripped copy of ``model``."""
+    m = onnx.ModelProto()
+    m.ir_version = model.ir_version
+    m.opset_import.extend(model.opset_import)
+    m.functions.extend(model.functions)
+    m.graph.name = graph_name
+    return m
+
+
 def default_opset(model: onnx.ModelProto) -> int | None:
     """The default-domain (ai.onnx) opset the model imports, or None."""
     for imp in model.opset_import:

@@ -240,9 +240,25 @@ def train(cfg: TrainConfig, log: Callable[[str], None] = print) -> Path:
         torch.use_deterministic_algorithms(det, warn_only=det_warn)
 
 
+def _load_checkpoint(path: Path, flag: str) -> dict:
+    """A checkpoint dict written by this loop (``last.pt`` / ``best.pt``), or LscInputError."""
+    if not path.exists():
+        raise LscInputError(f"{flag}: no checkpoint {path}")
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:  # torch raises several types for a file that is not a checkpoint
+        raise LscInputError(f"{flag}: {path} is not a readable checkpoint ({type(e).__name__})") from None
+    if not isinstance(ck, dict):
+        raise LscInputError(f"{flag}: {path} is not a checkpoint of this training loop")
+    return ck
+
+
 def _train(cfg: TrainConfig, log: Callable[[str], None]) -> Path:
     t_start = time.perf_counter()
     out = Path(cfg.out)
+    # read a warm-start checkpoint before anything is written: a bad one leaves no run folder
+    init_ck = (_load_checkpoint(Path(cfg.init_weights), "--init-weights")
+               if cfg.init_weights and not cfg.resume else None)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
 
@@ -259,9 +275,7 @@ def _train(cfg: TrainConfig, log: Callable[[str], None]) -> Path:
 
     last = out / "last.pt"
     if cfg.resume:
-        if not last.exists():
-            raise LscInputError(f"--resume: no checkpoint {last}")
-        ck = torch.load(last, map_location="cpu", weights_only=False)
+        ck = _load_checkpoint(last, "--resume")
         model.load_state_dict(ck["model"])
         ema.ema.load_state_dict(ck["ema"])
         ema.updates = ck["ema_updates"]
@@ -269,14 +283,11 @@ def _train(cfg: TrainConfig, log: Callable[[str], None]) -> Path:
         start_epoch = ck["epoch"] + 1
         best, best_epoch, rows = ck["best_fitness"], ck["best_epoch"], ck["rows"]
         log(f"resumed from {last}: epoch {start_epoch}/{epochs}, best val mAP50-95 {best:.4f}")
-    elif cfg.init_weights:
+    elif init_ck is not None:
         # Warm start: weights only (the EMA of an earlier run); optimizer, schedule and EMA
         # averaging start fresh, so this run's cosine spans its own epochs.
         src = Path(cfg.init_weights)
-        if not src.exists():
-            raise LscInputError(f"--init-weights: no checkpoint {src}")
-        ck = torch.load(src, map_location="cpu", weights_only=False)
-        state = ck.get("ema") or ck.get("model")
+        state = init_ck.get("ema") or init_ck.get("model")
         if state is None:
             raise LscInputError(f"--init-weights: {src} holds neither 'ema' nor 'model' weights")
         try:

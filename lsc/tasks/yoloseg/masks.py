@@ -97,15 +97,24 @@ class MaskAssembler:
 
     def crop_bounds(self, boxes: np.ndarray, k: int) -> np.ndarray:
         """(4, k) int64 rows x0, y0, x1, y1: the crop is [y0, y1) x [x0, x1) in proto pixels."""
+        return self._bounds(boxes, k, (self.ratio_x, self.ratio_y), (self.pw, self.ph))
+
+    def output_bounds(self, boxes: np.ndarray, k: int) -> np.ndarray:
+        """(4, k) int64 rows x0, y0, x1, y1: the native crop [y0, y1) x [x0, x1) in input pixels."""
+        return self._bounds(boxes, k, None, (self.W, self.H))
+
+    def _bounds(self, boxes: np.ndarray, k: int, ratio, lim) -> np.ndarray:
+        """ceil(box coordinate [* ratio]) clipped to [0, lim], as int64 rows x0, y0, x1, y1."""
         bf = self._bf[: 4 * k].reshape(4, k)
-        lim = (self.pw, self.ph, self.pw, self.ph)
-        ratio = (self.ratio_x, self.ratio_y, self.ratio_x, self.ratio_y)
         for c in range(4):
             row = bf[c]
-            np.multiply(boxes[:k, c], ratio[c], out=row)
-            np.ceil(row, out=row)
+            if ratio is None:
+                np.ceil(boxes[:k, c], out=row)
+            else:
+                np.multiply(boxes[:k, c], ratio[c % 2], out=row)
+                np.ceil(row, out=row)
             np.fmax(row, 0.0, out=row)
-            np.fmin(row, lim[c], out=row)
+            np.fmin(row, lim[c % 2], out=row)
         bi = self._bi[: 4 * k].reshape(4, k)
         np.copyto(bi, bf, casting="unsafe")
         return bi
@@ -123,19 +132,6 @@ class MaskAssembler:
         if self.mode == "native":
             return self._run_native(protos, coeffs, boxes, k)
         return self._run_proto(protos, coeffs, boxes, k)
-
-    def output_bounds(self, boxes: np.ndarray, k: int) -> np.ndarray:
-        """(4, k) int64 rows x0, y0, x1, y1: the native crop [y0, y1) x [x0, x1) in input pixels."""
-        bf = self._bf[: 4 * k].reshape(4, k)
-        lim = (self.W, self.H, self.W, self.H)
-        for c in range(4):
-            row = bf[c]
-            np.ceil(boxes[:k, c], out=row)
-            np.fmax(row, 0.0, out=row)
-            np.fmin(row, lim[c], out=row)
-        bi = self._bi[: 4 * k].reshape(4, k)
-        np.copyto(bi, bf, casting="unsafe")
-        return bi
 
     def _clear(self, plane: np.ndarray, i: int, keep: tuple[int, int, int, int]) -> None:
         """Reset slot i's last written rectangle unless ``keep`` (Y0, Y1, X0, X1) covers it."""
@@ -177,7 +173,7 @@ class MaskAssembler:
         return masks[:k]
 
     def _run_proto(self, protos: np.ndarray, coeffs: np.ndarray, boxes: np.ndarray, k: int) -> np.ndarray:
-        masks, dirty = self.masks, self._dirty
+        masks = self.masks
         bi = self.crop_bounds(boxes, k)
         ph, pw, H, W = self.ph, self.pw, self.H, self.W
         ry, rx = self.ry, self.rx
@@ -185,11 +181,8 @@ class MaskAssembler:
             for i in range(k):
                 x0, y0, x1, y1 = bi.item(0, i), bi.item(1, i), bi.item(2, i), bi.item(3, i)
                 plane = masks[i]
-                oy0, oy1, ox0, ox1 = dirty.item(i, 0), dirty.item(i, 1), dirty.item(i, 2), dirty.item(i, 3)
                 if y1 <= y0 or x1 <= x0:  # empty crop: an all-false mask
-                    if oy1 > oy0:
-                        plane[oy0:oy1, ox0:ox1] = False
-                        dirty[i] = 0
+                    self._clear(plane, i, (0, 0, 0, 0))
                     continue
                 if self.windowed:
                     a, b = max(y0 - 1, 0), min(y1 + 1, ph)
@@ -209,13 +202,11 @@ class MaskAssembler:
                 uh, uw = Y1 - Y0, X1 - X0
                 up = self._up[: uh * uw].reshape(uh, uw)
                 cv2.resize(win, (uw, uh), dst=up, interpolation=cv2.INTER_LINEAR)
-                if oy1 > oy0 and not (Y0 <= oy0 and oy1 <= Y1 and X0 <= ox0 and ox1 <= X1):
-                    plane[oy0:oy1, ox0:ox1] = False
+                self._clear(plane, i, (Y0, Y1, X0, X1))
                 if uh == H and uw == W:
                     np.greater(up, self._half, out=plane)
                 else:
                     binw = self._bin[: uh * uw].reshape(uh, uw)
                     np.greater(up, self._half, out=binw)
                     np.copyto(plane[Y0:Y1, X0:X1], binw)
-                dirty[i, 0], dirty[i, 1], dirty[i, 2], dirty[i, 3] = Y0, Y1, X0, X1
         return masks[:k]

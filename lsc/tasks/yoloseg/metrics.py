@@ -185,6 +185,10 @@ class _Accumulator:
         e["ignored"].append(np.zeros_like(matched) if ignored is None else ignored)
         e["ngt"] += ngt
 
+    @property
+    def num_gt(self) -> int:
+        return sum(e["ngt"] for e in self.per_class.values())
+
     def summarize(self) -> tuple[float, float, dict[int, float]]:
         """(mAP50-95, mAP50, per-class AP50-95) by the module docstring's rules."""
         T = IOU_THRESHOLDS.shape[0]
@@ -231,7 +235,6 @@ def evaluate_masks(gts: Sequence[tuple[np.ndarray, np.ndarray]], preds: Sequence
     ranges = _check_ranges(area_ranges)
     acc_all = _Accumulator()
     acc_rng = {name: _Accumulator() for name in ranges}
-    ngt_rng = dict.fromkeys(ranges, 0)
     matched_ious: list[np.ndarray] = []
     num_gt = num_pred = 0
     for (gm, gc), p in zip(gts, preds):
@@ -263,15 +266,13 @@ def evaluate_masks(gts: Sequence[tuple[np.ndarray, np.ndarray]], preds: Sequence
                 d_out = (p_area[d] < lo) | (p_area[d] > hi)
                 # gi == -1 (unmatched) picks the appended False; np.where then uses d_out
                 d_ig = np.where(m, np.append(g_ig, False)[gi], d_out[None, :])
-                ngt = int(np.count_nonzero(~g_ig))
-                acc_rng[name].add(int(c), ps[d], m, d_ig, ngt)
-                ngt_rng[name] += ngt
+                acc_rng[name].add(int(c), ps[d], m, d_ig, int(np.count_nonzero(~g_ig)))
     map50_95, map50, per_class_ap = acc_all.summarize()
     by_area = {}
     for name, (lo, hi) in ranges.items():
         a5095, a50, pca = acc_rng[name].summarize()
         by_area[name] = {"area_range": (lo, hi), "map50_95": a5095, "map50": a50,
-                         "per_class_ap": pca, "num_gt": ngt_rng[name]}
+                         "per_class_ap": pca, "num_gt": acc_rng[name].num_gt}
     mi = np.concatenate(matched_ious) if matched_ious else np.zeros(0)
     return MaskMetrics(
         map50_95=map50_95, map50=map50, mean_iou=float(mi.mean()) if mi.size else 0.0,
