@@ -75,7 +75,7 @@ from lsc.errors import LscInputError  # noqa: E402
 
 PEER_CHILD = ROOT / "benchmarks" / "peers" / "quantize_peer.py"
 DEFAULT_PEER_PYTHON = ROOT / "benchmarks" / "_work" / "peers-venv" / "bin" / "python"
-DEFAULT_MODEL = ROOT / "examples" / "models" / "yolov8n_seg_lunar_trained_256.onnx"
+DEFAULT_MODEL = ROOT / "examples" / "models" / "yolov8n_seg_lunar_trained_320.onnx"
 METHODS = ("avis", "random", "kcenter")
 METHOD_LABELS = {"avis": "lsc AVIS", "random": "lsc random", "kcenter": "lsc k-center"}
 PEERS = {  # name -> (tool, keep lsc's CPU tail in float, label)

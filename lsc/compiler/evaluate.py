@@ -434,7 +434,9 @@ def evaluate(model_path: str | Path, out_dir: str | Path, test_count: int = 100,
 def _fmt(v, std=None, pct=False) -> str:
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
         return "–"
-    s = f"{v:.1f}%" if pct else f"{v:.3f}"
+    digits = 1 if pct else 3
+    v = round(float(v), digits) + 0.0  # a tiny negative rounds to -0.0; print it as 0.0
+    s = f"{v:.{digits}f}%" if pct else f"{v:.{digits}f}"
     if std:
         s += f" ± {std:.3f}"
     return s

@@ -199,3 +199,12 @@ def test_size_table_cells(result):
             for m in r["backends"][b]["per_config"]:
                 m.pop("by_area", None)
     assert "by class and size" not in ev.format_table(res)
+
+
+def test_fmt_prints_a_tiny_negative_as_zero():
+    # a source-model row a hair above the reference: drop -1e-5 % must not print "-0.0%"
+    assert ev._fmt(-1e-5, pct=True) == "0.0%"
+    assert ev._fmt(-1e-5) == "0.000"
+    assert ev._fmt(-0.06, pct=True) == "-0.1%"
+    assert ev._fmt(0.5804, 0.0021) == "0.580 ± 0.002"
+    assert ev._fmt(None) == "–" and ev._fmt(float("nan")) == "–"

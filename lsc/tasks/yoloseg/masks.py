@@ -26,8 +26,8 @@ replicate the same border row).
     mask_i = up_i > 0.5
 
 Cropping at proto resolution rounds each box to 4-pixel steps before the resize blurs it:
-small instances lose most of their mask (on the lunar test split, instances under 64 px
-score mask mAP50-95 0.005 this way and 0.09 natively; all instances 0.315 vs 0.496).
+small instances lose most of their mask (on the 320² lunar test split, instances under
+64 px score mask mAP50-95 0.020 this way and 0.154 natively; all instances 0.404 vs 0.595).
 
 Only the box matters: outside the crop the probability is exactly 0, so the work is done on
 a window. Integer pixels with y1' <= y < y2' are y in [ceil(y1'), ceil(y2')), clipped to the
