@@ -38,8 +38,8 @@ def _observer_options(threads: int) -> ort.SessionOptions:
 def _session(data: bytes, threads: int) -> ort.InferenceSession:
     sess = ort.InferenceSession(data, sess_options=_observer_options(threads),
                                 providers=["CPUExecutionProvider"])
-    # ORT's Python wrapper keeps the serialized model for the session's lifetime (its own
-    # TODO says so); the C++ session no longer needs it: one model-size copy fewer.
+    # ORT's Python wrapper keeps the serialized model for the session's lifetime although
+    # the C++ session no longer reads it once built: dropping it saves a model-size copy.
     if getattr(sess, "_model_bytes", None) is not None:
         sess._model_bytes = None
     return sess

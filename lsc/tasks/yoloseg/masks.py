@@ -129,9 +129,18 @@ class MaskAssembler:
             raise LscInputError(f"{k} detections exceed max_det {self.max_det}")
         if k == 0:
             return self.masks[:0]
-        if self.mode == "native":
-            return self._run_native(protos, coeffs, boxes, k)
-        return self._run_proto(protos, coeffs, boxes, k)
+        native = self.mode == "native"
+        bi = self.output_bounds(boxes, k) if native else self.crop_bounds(boxes, k)
+        one = self._native_one if native else self._proto_one
+        masks = self.masks
+        with np.errstate(over="ignore"):  # proto: exp(-logit) may overflow to inf, sigmoid 0
+            for i in range(k):
+                x0, y0, x1, y1 = bi.item(0, i), bi.item(1, i), bi.item(2, i), bi.item(3, i)
+                if y1 <= y0 or x1 <= x0:  # empty crop: an all-false mask
+                    self._clear(masks[i], i, (0, 0, 0, 0))
+                    continue
+                one(protos, coeffs[i], masks[i], i, x0, y0, x1, y1)
+        return masks[:k]
 
     def _clear(self, plane: np.ndarray, i: int, keep: tuple[int, int, int, int]) -> None:
         """Reset slot i's last written rectangle unless ``keep`` (Y0, Y1, X0, X1) covers it."""
@@ -142,71 +151,53 @@ class MaskAssembler:
             plane[oy0:oy1, ox0:ox1] = False
         dirty[i, 0], dirty[i, 1], dirty[i, 2], dirty[i, 3] = Y0, Y1, X0, X1
 
-    def _run_native(self, protos: np.ndarray, coeffs: np.ndarray, boxes: np.ndarray, k: int) -> np.ndarray:
-        masks = self.masks
-        bi = self.output_bounds(boxes, k)
-        ph, pw, H, W = self.ph, self.pw, self.H, self.W
+    def _native_one(self, protos, coeff, plane, i, x0, y0, x1, y1) -> None:
+        """Slot i's native mask; [y0, y1) x [x0, x1) is its non-empty crop in input pixels."""
         ry, rx = self.ry, self.rx
-        for i in range(k):
-            x0, y0, x1, y1 = bi.item(0, i), bi.item(1, i), bi.item(2, i), bi.item(3, i)
-            plane = masks[i]
-            if y1 <= y0 or x1 <= x0:  # empty crop: an all-false mask
-                self._clear(plane, i, (0, 0, 0, 0))
-                continue
-            if self.windowed:
-                a, b = max(y0 // ry - 1, 0), min((y1 - 1) // ry + 2, ph)
-                c, d = max(x0 // rx - 1, 0), min((x1 - 1) // rx + 2, pw)
-                Y0, X0 = a * ry, c * rx
-                uh, uw = (b - a) * ry, (d - c) * rx
-            else:
-                a, b, c, d = 0, ph, 0, pw
-                Y0, X0, uh, uw = 0, 0, H, W
-            wh, ww = b - a, d - c
-            win = self._win[: wh * ww].reshape(wh, ww)
-            np.matmul(coeffs[i], protos[:, a:b, c:d].transpose(1, 0, 2), out=win)
-            up = self._up[: uh * uw].reshape(uh, uw)
-            cv2.resize(win, (uw, uh), dst=up, interpolation=cv2.INTER_LINEAR)
-            self._clear(plane, i, (y0, y1, x0, x1))
-            binw = self._bin[: uh * uw].reshape(uh, uw)
-            np.greater(up, self._zero, out=binw)
-            np.copyto(plane[y0:y1, x0:x1], binw[y0 - Y0 : y1 - Y0, x0 - X0 : x1 - X0])
-        return masks[:k]
+        if self.windowed:
+            a, b = max(y0 // ry - 1, 0), min((y1 - 1) // ry + 2, self.ph)
+            c, d = max(x0 // rx - 1, 0), min((x1 - 1) // rx + 2, self.pw)
+            Y0, X0 = a * ry, c * rx
+            uh, uw = (b - a) * ry, (d - c) * rx
+        else:
+            a, b, c, d = 0, self.ph, 0, self.pw
+            Y0, X0, uh, uw = 0, 0, self.H, self.W
+        wh, ww = b - a, d - c
+        win = self._win[: wh * ww].reshape(wh, ww)
+        np.matmul(coeff, protos[:, a:b, c:d].transpose(1, 0, 2), out=win)
+        up = self._up[: uh * uw].reshape(uh, uw)
+        cv2.resize(win, (uw, uh), dst=up, interpolation=cv2.INTER_LINEAR)
+        self._clear(plane, i, (y0, y1, x0, x1))
+        binw = self._bin[: uh * uw].reshape(uh, uw)
+        np.greater(up, self._zero, out=binw)
+        np.copyto(plane[y0:y1, x0:x1], binw[y0 - Y0 : y1 - Y0, x0 - X0 : x1 - X0])
 
-    def _run_proto(self, protos: np.ndarray, coeffs: np.ndarray, boxes: np.ndarray, k: int) -> np.ndarray:
-        masks = self.masks
-        bi = self.crop_bounds(boxes, k)
+    def _proto_one(self, protos, coeff, plane, i, x0, y0, x1, y1) -> None:
+        """Slot i's proto-mode mask; [y0, y1) x [x0, x1) is its non-empty crop in proto pixels."""
         ph, pw, H, W = self.ph, self.pw, self.H, self.W
         ry, rx = self.ry, self.rx
-        with np.errstate(over="ignore"):
-            for i in range(k):
-                x0, y0, x1, y1 = bi.item(0, i), bi.item(1, i), bi.item(2, i), bi.item(3, i)
-                plane = masks[i]
-                if y1 <= y0 or x1 <= x0:  # empty crop: an all-false mask
-                    self._clear(plane, i, (0, 0, 0, 0))
-                    continue
-                if self.windowed:
-                    a, b = max(y0 - 1, 0), min(y1 + 1, ph)
-                    c, d = max(x0 - 1, 0), min(x1 + 1, pw)
-                    Y0, Y1, X0, X1 = a * ry, b * ry, c * rx, d * rx
-                else:
-                    a, b, c, d = 0, ph, 0, pw
-                    Y0, Y1, X0, X1 = 0, H, 0, W
-                wh, ww = b - a, d - c
-                win = self._win[: wh * ww].reshape(wh, ww)
-                win.fill(-np.inf)  # sigmoid(-inf) = 0: the crop
-                np.matmul(coeffs[i], protos[:, y0:y1, x0:x1].transpose(1, 0, 2), out=win[y0 - a : y1 - a, x0 - c : x1 - c])
-                np.negative(win, out=win)
-                np.exp(win, out=win)
-                np.add(win, self._one, out=win)
-                np.reciprocal(win, out=win)
-                uh, uw = Y1 - Y0, X1 - X0
-                up = self._up[: uh * uw].reshape(uh, uw)
-                cv2.resize(win, (uw, uh), dst=up, interpolation=cv2.INTER_LINEAR)
-                self._clear(plane, i, (Y0, Y1, X0, X1))
-                if uh == H and uw == W:
-                    np.greater(up, self._half, out=plane)
-                else:
-                    binw = self._bin[: uh * uw].reshape(uh, uw)
-                    np.greater(up, self._half, out=binw)
-                    np.copyto(plane[Y0:Y1, X0:X1], binw)
-        return masks[:k]
+        if self.windowed:
+            a, b = max(y0 - 1, 0), min(y1 + 1, ph)
+            c, d = max(x0 - 1, 0), min(x1 + 1, pw)
+            Y0, Y1, X0, X1 = a * ry, b * ry, c * rx, d * rx
+        else:
+            a, b, c, d = 0, ph, 0, pw
+            Y0, Y1, X0, X1 = 0, H, 0, W
+        wh, ww = b - a, d - c
+        win = self._win[: wh * ww].reshape(wh, ww)
+        win.fill(-np.inf)  # sigmoid(-inf) = 0: the crop
+        np.matmul(coeff, protos[:, y0:y1, x0:x1].transpose(1, 0, 2), out=win[y0 - a : y1 - a, x0 - c : x1 - c])
+        np.negative(win, out=win)
+        np.exp(win, out=win)
+        np.add(win, self._one, out=win)
+        np.reciprocal(win, out=win)
+        uh, uw = Y1 - Y0, X1 - X0
+        up = self._up[: uh * uw].reshape(uh, uw)
+        cv2.resize(win, (uw, uh), dst=up, interpolation=cv2.INTER_LINEAR)
+        self._clear(plane, i, (Y0, Y1, X0, X1))
+        if uh == H and uw == W:
+            np.greater(up, self._half, out=plane)
+        else:
+            binw = self._bin[: uh * uw].reshape(uh, uw)
+            np.greater(up, self._half, out=binw)
+            np.copyto(plane[Y0:Y1, X0:X1], binw)

@@ -107,7 +107,6 @@ class YoloSegPostprocessor:
 
         self._nms = GreedyNMS(M, D, iou_thres, matrix_limit=nms_matrix_limit)
         self._masks = MaskAssembler((H, W), self.proto_hw, nm, D, mode=mask_mode)
-        self.mask_mode = mask_mode
         # per anchor
         self._conf = np.zeros(A, dtype=np.float32)
         self._conf_bits = self._conf.view(np.int32)
@@ -131,6 +130,11 @@ class YoloSegPostprocessor:
         self._gcoef = np.zeros(nm * D, dtype=np.float32)
         self._coef = np.zeros((D, nm), dtype=np.float32)
         self._half = np.float32(0.5)
+
+    @property
+    def mask_mode(self) -> str:
+        """"native" or "proto" (``masks.MaskAssembler``)."""
+        return self._masks.mode
 
     # -- input checks ---------------------------------------------------------------
     def _check(self, output0, output1) -> tuple[np.ndarray, np.ndarray]:
