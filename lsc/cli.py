@@ -89,12 +89,20 @@ def cli(debug: bool) -> None:
 @click.option("--sensitivity", is_flag=True,
               help="Per-layer quantization sensitivity into report.json (see `lsc report "
                    "--sensitivity`; 2 forwards per DPU layer and held-out input).")
+@click.option("--reconstruct/--no-reconstruct", default=False, show_default=True,
+              help="Learn each DPU conv's int8 weight rounding layer by layer (AdaRound, "
+                   "label-free, on the calibration images; docs/calibration.md).")
+@click.option("--reconstruct-iters", type=int, default=None,
+              help="Gradient steps per layer for --reconstruct (default: docs/calibration.md).")
+@click.option("--refine-positions/--no-refine-positions", default=False, show_default=True,
+              help="Output-aware fix positions: try ±1 on each position group, keep what "
+                   "lowers its consumer block's error (docs/calibration.md).")
 @click.option("--json", "as_json", is_flag=True, help="Print report.json instead of text.")
 @click.option("--debug", is_flag=True, help="Show tracebacks and near-miss details.")
 def compile_cmd(model, out_dir, backend, target, backend_options, pass_options, input_shapes, calib, calib_method, calib_pool,
                 calib_size, seed, bias_correction, equalization, preprocess, passes,
-                skip_passes, no_legalize, no_silu_compensation, dump_after, sensitivity, as_json,
-                debug):
+                skip_passes, no_legalize, no_silu_compensation, dump_after, sensitivity,
+                reconstruct, reconstruct_iters, refine_positions, as_json, debug):
     """Compile MODEL.onnx into OUT_DIR (optimized.onnx, quantized.onnx, model.xmodel, report.json)."""
     from lsc.compiler.config import CompileOptions
     from lsc.compiler.driver import compile_model
@@ -115,7 +123,8 @@ def compile_cmd(model, out_dir, backend, target, backend_options, pass_options, 
         bias_correction=bias_correction, equalization=equalization, preprocess=preprocess,
         passes=pass_list, skip_passes=tuple(skip_passes), legalize=not no_legalize,
         silu_compensation=not no_silu_compensation, dump_after=dump_after,
-        sensitivity=sensitivity, debug=_DEBUG["on"])
+        sensitivity=sensitivity, reconstruct=reconstruct, reconstruct_iters=reconstruct_iters,
+        refine_positions=refine_positions, debug=_DEBUG["on"])
     log = (lambda msg: click.echo(msg, err=True)) if as_json else click.echo
     result = compile_model(opts, log=log)
     if as_json:
@@ -284,6 +293,45 @@ def eval_cmd(model, out_dir, test_count, data_seed, calib_pool, calib_size, seed
         _emit_json(result)
     else:
         click.echo(format_table(result), nl=False)
+
+
+@cli.command("criticality")
+@click.argument("out_dir", type=click.Path(path_type=Path))
+@click.option("--severity", "severity_file", type=click.Path(path_type=Path), default=None,
+              help="TOML severity table merged over the shipped one (docs/criticality.md).")
+@click.option("--mitigations", default=None, metavar="LIST",
+              help="Cumulative mitigation stages, in order (default static,tmr,edac).")
+@click.option("--plot", "plot_dir", type=click.Path(path_type=Path), default=None,
+              help="Write the per-block and mitigation figures here (needs the `eval` extra).")
+@click.option("--csv", "csv_file", type=click.Path(path_type=Path), default=None,
+              help="Write the ECSS-style worksheet (one row per block and DPU layer).")
+@click.option("--remeasure", is_flag=True,
+              help="Measure the CPU side again (default: reuse the record in OUT_DIR).")
+@click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
+def criticality_cmd(out_dir, severity_file, mitigations, plot_dir, csv_file, remeasure, as_json):
+    """Radiation criticality C = O x S per block, per DPU layer and global, and the cumulative
+    mitigation table, for a compile OUT_DIR."""
+    from lsc.analysis.report import analyze, check_outputs, format_report, to_csv, write_text
+
+    check_outputs(csv_file, plot_dir)
+    if plot_dir is not None:
+        try:
+            import matplotlib  # noqa: F401
+        except ImportError:
+            raise LscInputError("--plot needs matplotlib (pip install 'lsc[eval]')") from None
+    report = analyze(out_dir, severity_file, mitigations, remeasure,
+                     log=lambda msg: click.echo(msg, err=True))
+    if csv_file is not None:
+        write_text(csv_file, to_csv(report))
+    if plot_dir is not None:
+        from lsc.analysis.plots import plot_all
+
+        for path in plot_all(report, plot_dir):
+            click.echo(f"lsc: wrote {path}", err=True)
+    if as_json:
+        _emit_json(report)
+    else:
+        click.echo(format_report(report), nl=False)
 
 
 @cli.group("data")

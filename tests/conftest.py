@@ -5,7 +5,13 @@ from __future__ import annotations
 import numpy as np
 import onnx
 import pytest
+from hypothesis import settings
 from onnx import TensorProto, helper, numpy_helper
+
+# Fuzz tests draw their examples from a fixed seed: the suite gives the same verdict on every
+# run (a new failure is found by raising max_examples locally, not by chance in CI).
+settings.register_profile("lsc", derandomize=True, print_blob=True)
+settings.load_profile("lsc")
 
 
 def tiny_conv_model(dynamic: bool = False, opset: int = 17) -> onnx.ModelProto:

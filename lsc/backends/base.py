@@ -57,17 +57,50 @@ class SupportOracle(Protocol):
 
 
 @dataclass(frozen=True)
+class ActPositionRule:
+    """What a backend's activation unit needs of the fix positions around one activation
+    (inclusive bounds, ``None``: unbounded): ``out`` bounds the activation's output position;
+    ``acc`` the position of the exact value it reads (a conv's accumulator, wpos + ipos);
+    ``inp`` its input's position when it runs standalone (not fused into a producer), and
+    ``in_shift_max`` the most its output position may exceed that input's. The backend's
+    lowering checks the rule and the quantizer satisfies it (``admits``)."""
+
+    out: tuple[int | None, int | None] = (None, None)
+    acc: tuple[int | None, int | None] = (None, None)
+    inp: tuple[int | None, int | None] = (None, None)
+    in_shift_max: int | None = None
+    # A product of two tensors (the op type "Mul"): its output shift, the input positions
+    # summed minus the output position, stays inside this range.
+    product_shift: tuple[int | None, int | None] = (None, None)
+
+    def admits(self, out: int, acc: int | None = None) -> bool:
+        def inside(v, lo_hi):
+            lo, hi = lo_hi
+            return (lo is None or v >= lo) and (hi is None or v <= hi)
+        return inside(out, self.out) and (acc is None or inside(acc, self.acc))
+
+
+#: The ``QuantScheme.act_rules`` key whose rule's ``out`` bounds every quantized tensor's
+#: position (a backend's position fields), not only an activation's.
+ANY_TENSOR = "*"
+
+
+@dataclass(frozen=True)
 class QuantScheme:
     """The quantization a backend needs. ``finalize(model, partition=None)`` (optional)
     rewrites the quantized model so that ONNX Runtime computes exactly the backend's
     arithmetic — only on the partition's accelerator nodes, which the driver passes — and
     returns the model and entries merged into report.json ``quantization`` (the DPU's:
-    ``dpu_exact``, ``fix_pos``)."""
+    ``dpu_exact``, ``fix_pos``). ``act_rules``: ONNX activation op type (``Clip`` is the
+    fused Clip(0, 6); ``Mul``: a two-tensor product; ``ANY_TENSOR``: every quantized tensor)
+    → the ``ActPositionRule`` the backend needs; the quantizer's positions satisfy every
+    rule."""
 
     name: str
     power_of_two: bool = True
     per_tensor: bool = True
     finalize: Callable[..., tuple[onnx.ModelProto, dict]] | None = None
+    act_rules: Mapping[str, ActPositionRule] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -109,6 +142,74 @@ class TensorSpec:
     dtype: np.dtype
 
 
+@dataclass(frozen=True)
+class StoragePiece:
+    """One piece of an accelerator binary's storage and when its content matters (what
+    ``lsc criticality`` turns into exposure: bytes × residency).
+
+    ``region`` is the backend's storage name (the DPU's INSTR, PARAM, IO, WORK and on-chip
+    FMAP, WGT, BIAS); ``layer`` the lowered layer the bytes belong to (None: shared);
+    ``live`` the instruction steps [first, last] over which the value must survive
+    (None: persistent, held for the whole frame)."""
+
+    region: str
+    name: str
+    layer: str | None
+    nbytes: int
+    live: tuple[int, int] | None
+
+
+@dataclass(frozen=True)
+class StorageLayer:
+    """A lowered layer: its name, kind and instruction steps [first_instr, first_instr + n_instr)."""
+
+    name: str
+    kind: str
+    first_instr: int
+    n_instr: int
+
+
+@dataclass(frozen=True)
+class HostBuffer:
+    """A host-side buffer the runtime fills or reads per frame (the DPU's quantize /
+    dequantize): ``float_bytes`` of the float tensor, ``device_bytes`` of its device copy."""
+
+    name: str
+    direction: str                         # "in" (host → device) | "out" (device → host)
+    float_bytes: int
+    device_bytes: int
+
+
+@dataclass(frozen=True)
+class StorageMap:
+    """Everything the criticality analysis needs from a compiled binary: its storage pieces,
+    layers, the time each instruction step starts and ends (cycles, from the backend's
+    cycle model), the host buffers and what the loader keeps resident besides the pieces."""
+
+    backend: str
+    target: str
+    clock_mhz: float
+    ddr_bytes_per_cycle: float
+    pieces: tuple[StoragePiece, ...]
+    layers: tuple[StorageLayer, ...]
+    step_cycles: tuple[tuple[int, int], ...]   # per instruction step: (start, end) cycle
+    host_buffers: tuple[HostBuffer, ...] = ()
+    loader_bytes: int = 0
+
+    @property
+    def total_cycles(self) -> int:
+        return max((e for _, e in self.step_cycles), default=0)
+
+
+@dataclass(frozen=True)
+class Phase:
+    """A measured interval of one frame: ``kind`` "host" (CPU work of the runtime) or
+    "accelerator" (the device's part, whose own time comes from the cycle model)."""
+
+    kind: str
+    seconds: float
+
+
 class Runner(ABC):
     """A loaded artifact. ``run(feeds)`` returns every graph output by name."""
 
@@ -132,6 +233,12 @@ class Runner(ABC):
     def output_lsb(self) -> dict[str, float]:
         """Output name → its fixed-point step, for outputs that have one (``lsc diff`` LSB)."""
         return {}
+
+    def run_phases(self, feeds: Mapping[str, np.ndarray]
+                   ) -> tuple[dict[str, np.ndarray], tuple[Phase, ...]] | None:
+        """``run`` with its wall time split into host and accelerator phases, in order
+        (``lsc criticality`` measures the host side with it); None: not supported."""
+        return None
 
 
 class Backend(ABC):
@@ -195,6 +302,13 @@ class Backend(ABC):
         """(text, json) describing an artifact for ``lsc inspect``."""
         raise LscInputError(f"backend {self.name!r} has nothing to inspect in {path.name}")
 
+    def storage_map(self, path: Path, section: Mapping[str, Any] | None = None
+                    ) -> StorageMap | None:
+        """The storage pieces, layers and per-instruction times of the compiled artifact at
+        ``path`` (``section``: its report.json ``backends.<name>`` entry, for the settings it
+        was costed with); None: this backend has no storage model (``lsc criticality``)."""
+        return None
+
     def per_layer_diff(self, out_dir: Path, reference: "Backend", feeds: list[dict]
                        ) -> tuple[list[dict], dict | None]:
         """Optional per-tensor comparison for ``lsc diff --per-layer``: (rows, first row that
@@ -202,5 +316,6 @@ class Backend(ABC):
         raise LscInputError(f"backend {self.name!r} has no per-layer comparison")
 
 
-__all__ = ["Artifact", "Backend", "CompileRequest", "QuantScheme", "Runner", "Stage",
+__all__ = ["ActPositionRule", "Artifact", "Backend", "CompileRequest", "HostBuffer", "Phase",
+           "QuantScheme", "Runner", "Stage", "StorageLayer", "StorageMap", "StoragePiece",
            "SupportOracle", "TargetInfo", "TensorSpec"]

@@ -24,11 +24,13 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field
+from typing import Mapping
 
 import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
+from lsc.backends.base import ANY_TENSOR, ActPositionRule
 from lsc.calib import fixpos
 from lsc.errors import LscInputError
 from lsc.ir.graph import NameGen, attr, consumers, initializer_map, producers
@@ -206,9 +208,10 @@ class Positions:
 
 
 def resolve_positions(plan: QuantPlan, model: onnx.ModelProto, hists: dict,
-                      method: str) -> Positions:
-    """Group positions from merged histograms, then the DPU shift constraints (see docs)."""
-    inits = initializer_map(model.graph)
+                      method: str, rules: Mapping[str, ActPositionRule] | None = None
+                      ) -> Positions:
+    """Group positions from merged histograms, then the DPU shift constraints and the
+    backend's activation rules ``rules`` (``QuantScheme.act_rules``; see docs)."""
     groups = plan.groups.groups(plan.observed)
     gpos: dict[str, int] = {}
     for root, members in groups.items():
@@ -216,36 +219,207 @@ def resolve_positions(plan: QuantPlan, model: onnx.ModelProto, hists: dict,
         for m in members[1:]:
             h = h.merged(hists[m])
         gpos[root] = fixpos.activation_pos(h, method)
-    adjustments: list[str] = []
+    return positions_from_groups(plan, model, gpos, method, rules)
+
+
+def act_outputs(plan: QuantPlan, model: onnx.ModelProto
+                ) -> list[tuple[str, str, str | None, str | None]]:
+    """(activation op type, its quantized output, the fused conv node or None, the input of a
+    standalone one or None) for every DPU activation: the fused ones (after a Conv /
+    ConvTranspose / Gemm) and the standalone ones."""
+    out = [(c.act, c.qpoint, c.node, None) for c in plan.convs if c.act]
+    for n in model.graph.node:
+        if n.name in plan.dpu_nodes and n.op_type in FUSABLE_ACTS and n.name not in plan.fused \
+                and n.output[0] in plan.groups.parent:
+            out.append((n.op_type, n.output[0], None,
+                        n.input[0] if n.input[0] in plan.groups.parent else None))
+    return out
+
+
+def products(plan: QuantPlan, model: onnx.ModelProto) -> list[tuple[str, str, str, str]]:
+    """(node, input a, input b, output) for every DPU Mul of two quantized tensors."""
+    observed = plan.groups.parent
+    return [(n.name, n.input[0], n.input[1], n.output[0]) for n in model.graph.node
+            if n.op_type == "Mul" and n.name in plan.dpu_nodes and len(n.input) == 2
+            and all(t in observed for t in (n.input[0], n.input[1], n.output[0]))]
+
+
+def _product_outputs(plan, model, rules, gpos, adjustments) -> None:
+    """A two-tensor Mul's output position moved (in place) until its output shift
+    ``apos + bpos − opos`` lies in the rule's ``product_shift`` range."""
+    r = rules.get("Mul")
+    if r is None or r.product_shift == _NO_BOUND:
+        return
     find = plan.groups.find
+    lo, hi = r.product_shift
+    for node, a, b, out in products(plan, model):
+        root, s = find(out), gpos[find(a)] + gpos[find(b)]
+        new = _clamp(gpos[root], (None if hi is None else s - hi, None if lo is None else s - lo))
+        if new != gpos[root]:
+            adjustments.append(f"{root}: position {gpos[root]} → {new} ({node}: product "
+                               f"shift in [{lo}, {hi}])")
+            gpos[root] = new
+
+
+def _group_bounds(plan, model, rules) -> dict[str, tuple[int | None, int | None]]:
+    """Per position group, the intersection of the ``out`` bounds of the activations in it."""
+    bounds: dict[str, tuple[int | None, int | None]] = {}
+
+    def meet(t, rlo, rhi):
+        root = plan.groups.find(t)
+        lo, hi = bounds.get(root, (None, None))
+        lo = rlo if lo is None else (lo if rlo is None else max(lo, rlo))
+        hi = rhi if hi is None else (hi if rhi is None else min(hi, rhi))
+        bounds[root] = (lo, hi)
+
+    every = rules.get(ANY_TENSOR)
+    if every is not None and every.out != _NO_BOUND:
+        for t in plan.observed:
+            meet(t, *every.out)
+    for op, t, _, inp in act_outputs(plan, model):
+        r = rules.get(op)
+        if r is None:
+            continue
+        if r.out != _NO_BOUND:
+            meet(t, *r.out)
+        if inp is not None and r.inp != _NO_BOUND:
+            meet(inp, *r.inp)
+    return {k: v for k, v in bounds.items() if v != _NO_BOUND}
+
+
+def _standalone_inputs(plan, model, rules, gpos, bounds, adjustments) -> None:
+    """A standalone activation's input no coarser than ``in_shift_max`` below its output (the
+    input is made finer and keeps that as its group's lower bound), in place."""
+    find = plan.groups.find
+    for op, t, _, inp in act_outputs(plan, model):
+        r = rules.get(op)
+        if inp is None or r is None or r.in_shift_max is None:
+            continue
+        need, root = gpos[find(t)] - r.in_shift_max, find(inp)
+        lo, hi = bounds.get(root, _NO_BOUND)
+        bounds[root] = (need if lo is None else max(lo, need), hi)
+        if gpos[root] < need:
+            adjustments.append(f"{root}: position {gpos[root]} → {need} ({op} input at most "
+                               f"{r.in_shift_max} coarser than its output)")
+            gpos[root] = need
+
+
+def _clamp(v: int, lo_hi: tuple[int | None, int | None]) -> int:
+    lo, hi = lo_hi
+    if lo is not None and v < lo:
+        v = lo
+    if hi is not None and v > hi:
+        v = hi
+    return v
+
+
+_NO_BOUND = (None, None)
+
+
+def _align_adds(plan: QuantPlan, gpos: dict[str, int], bounds: dict, adjustments: list[str]
+                ) -> None:
+    """Eltwise Add read shifts ``ipos − opos`` in [0, 7], in place, to a fixed point (at most
+    64 rounds): the output moves to its coarsest input, but no coarser than its group's lower
+    bound — then the inputs below it are made finer and inherit that bound (so an upstream
+    Add cannot coarsen them again); an input more than 7 finer than the output is coarsened,
+    but not below its own bound — then the output is made finer instead."""
+    find = plan.groups.find
+    read_max = fixpos.ELTWISE_READ_RANGE[1]
+
+    def lower(root):
+        return bounds.get(root, _NO_BOUND)[0]
+
+    def raise_bound(root, lo):
+        old_lo, hi = bounds.get(root, _NO_BOUND)
+        bounds[root] = (lo if old_lo is None else max(old_lo, lo), hi)
+
+    def move(root, new, what, why):
+        adjustments.append(f"{what} position {gpos[root]} → {new} ({why})")
+        gpos[root] = new
+
     for _ in range(64):
         changed = False
         for node, ins, out in plan.adds:
             ro = find(out)
             lo = min(gpos[find(t)] for t in ins) if ins else gpos[ro]
             if gpos[ro] > lo:
-                adjustments.append(f"{node}: output position {gpos[ro]} → {lo} (read shift ≥ 0)")
-                gpos[ro] = lo
-                changed = True
+                new = _clamp(lo, (lower(ro), None))
+                if new != gpos[ro]:
+                    move(ro, new, f"{node}: output", "read shift ≥ 0")
+                    changed = True
+                for t in ins:
+                    rt = find(t)
+                    if gpos[rt] < new:
+                        raise_bound(rt, new)
+                        move(rt, new, f"{node}: input {t}", f"read shift ≥ 0, output bound {new}")
+                        changed = True
             for t in ins:
                 rt = find(t)
-                if gpos[rt] - gpos[ro] > fixpos.ELTWISE_READ_RANGE[1]:
-                    new = gpos[ro] + fixpos.ELTWISE_READ_RANGE[1]
-                    adjustments.append(f"{node}: input {t} position {gpos[rt]} → {new} "
-                                       f"(read shift ≤ 7)")
-                    gpos[rt] = new
+                if gpos[rt] - gpos[ro] > read_max:
+                    new = _clamp(gpos[ro] + read_max, (lower(rt), None))
+                    if new != gpos[rt]:
+                        move(rt, new, f"{node}: input {t}", "read shift ≤ 7")
+                    if new - gpos[ro] > read_max:
+                        raise_bound(ro, new - read_max)
+                        move(ro, new - read_max, f"{node}: output",
+                             f"read shift ≤ 7, input bound {new}")
                     changed = True
         if not changed:
             break
+
+
+def _conv_weight_pos(c: ConvSpec, wp: int, act: dict[str, int], rules, adjustments) -> int:
+    """The conv's weight position: ``shift_cut = wpos + ipos − opos`` in [0, 16], then the
+    accumulator ``wpos + ipos`` inside its fused activation's ``acc`` bounds."""
+    ipos, opos = act[c.input], act[c.qpoint]
+    adj = fixpos.conv_weight_pos_for_shift(wp, ipos, opos)
+    if adj != wp:
+        adjustments.append(f"{c.node}: weight position {wp} → {adj} (shift_cut in [0, 16])")
+    r = rules.get(c.act) if c.act else None
+    if r is not None and r.acc != _NO_BOUND:
+        acc = _clamp(adj + ipos, r.acc)
+        if acc != adj + ipos:
+            adjustments.append(f"{c.node}: weight position {adj} → {acc - ipos} ({c.act} "
+                               f"accumulator position {adj + ipos} → {acc})")
+            adj = acc - ipos
+    return adj
+
+
+def base_weight_positions(plan: QuantPlan, model: onnx.ModelProto, method: str) -> dict[str, int]:
+    """Conv node → its weight position from the weights alone (before the shift rules)."""
+    inits = initializer_map(model.graph)
+    return {c.node: fixpos.weight_pos(numpy_helper.to_array(inits[c.weight]), method)
+            for c in plan.convs}
+
+
+def positions_from_groups(plan: QuantPlan, model: onnx.ModelProto, gpos: dict[str, int],
+                          method: str, rules: Mapping[str, ActPositionRule] | None = None,
+                          weight_pos: dict[str, int] | None = None) -> Positions:
+    """Every position from the group positions ``gpos`` (root → position; not modified):
+    the activation rules' output bounds, the eltwise alignment, the conv weights (MinMSE, or
+    ``weight_pos`` node → position when given, then the shift and accumulator rules) and the
+    constant operands. LscInputError when the result still breaks a rule (``violations``)."""
+    rules = rules or {}
+    inits = initializer_map(model.graph)
+    gpos = dict(gpos)
+    adjustments: list[str] = []
+    bounds = _group_bounds(plan, model, rules)
+    for root, b in sorted(bounds.items()):
+        new = _clamp(gpos[root], b)
+        if new != gpos[root]:
+            adjustments.append(f"{root}: position {gpos[root]} → {new} (activation rule: "
+                               f"position in [{b[0]}, {b[1]}])")
+            gpos[root] = new
+    _standalone_inputs(plan, model, rules, gpos, bounds, adjustments)
+    _align_adds(plan, gpos, bounds, adjustments)
+    _product_outputs(plan, model, rules, gpos, adjustments)
+    find = plan.groups.find
     act = {t: gpos[find(t)] for t in plan.observed}
     weight = {}
     for c in plan.convs:
-        w = numpy_helper.to_array(inits[c.weight])
-        wp = fixpos.weight_pos(w, method)
-        adj = fixpos.conv_weight_pos_for_shift(wp, act[c.input], act[c.qpoint])
-        if adj != wp:
-            adjustments.append(f"{c.node}: weight position {wp} → {adj} (shift_cut in [0, 16])")
-        weight[c.node] = adj
+        wp = (weight_pos[c.node] if weight_pos is not None else
+              fixpos.weight_pos(numpy_helper.to_array(inits[c.weight]), method))
+        weight[c.node] = _conv_weight_pos(c, wp, act, rules, adjustments)
     const = {}
     add_out = {node: out for node, _, out in plan.adds}
     concat_out = {}
@@ -262,7 +436,52 @@ def resolve_positions(plan: QuantPlan, model: onnx.ModelProto, hists: dict,
                 o = act[add_out[node]]
                 p = min(max(p, o), o + fixpos.ELTWISE_READ_RANGE[1])
         const[(node, idx)] = p
-    return Positions(act, weight, const, adjustments)
+    pos = Positions(act, weight, const, adjustments)
+    bad = violations(plan, model, pos, rules)
+    if bad:
+        raise LscInputError(f"fix positions: no assignment satisfies the backend's shift "
+                            f"and activation rules ({bad[0]}; {len(bad)} in all)")
+    return pos
+
+
+def violations(plan: QuantPlan, model: onnx.ModelProto, pos: Positions,
+               rules: Mapping[str, ActPositionRule] | None = None) -> list[str]:
+    """Every rule ``pos`` breaks: eltwise Add read shifts in [0, 7], conv shift_cut in
+    [0, 16] and the activation rules (output bounds; a fused activation's accumulator)."""
+    rules = rules or {}
+    bad = []
+    for node, ins, out in plan.adds:
+        for t in ins:
+            d = pos.act[t] - pos.act[out]
+            if not fixpos.ELTWISE_READ_RANGE[0] <= d <= fixpos.ELTWISE_READ_RANGE[1]:
+                bad.append(f"{node}: read shift {d} of {t}")
+    convs = {c.node: c for c in plan.convs}
+    for c in plan.convs:
+        cut = pos.weight[c.node] + pos.act[c.input] - pos.act[c.qpoint]
+        if not fixpos.SHIFT_CUT_RANGE[0] <= cut <= fixpos.SHIFT_CUT_RANGE[1]:
+            bad.append(f"{c.node}: shift_cut {cut}")
+    for op, t, conv, inp in act_outputs(plan, model):
+        r = rules.get(op)
+        if r is None:
+            continue
+        acc = None if conv is None else pos.weight[conv] + pos.act[convs[conv].input]
+        if not r.admits(pos.act[t], acc):
+            bad.append(f"{op} output {t}: position {pos.act[t]}"
+                       + ("" if acc is None else f", accumulator {acc}"))
+        if inp is not None and (_clamp(pos.act[inp], r.inp) != pos.act[inp] or (
+                r.in_shift_max is not None and pos.act[t] - pos.act[inp] > r.in_shift_max)):
+            bad.append(f"{op} input {inp}: position {pos.act[inp]}, output {pos.act[t]}")
+    every = rules.get(ANY_TENSOR)
+    for t in plan.observed if every is not None else ():
+        if _clamp(pos.act[t], every.out) != pos.act[t]:
+            bad.append(f"{t}: position {pos.act[t]} outside [{every.out[0]}, {every.out[1]}]")
+    r = rules.get("Mul")
+    lo_hi = _NO_BOUND if r is None else r.product_shift
+    for node, a, b, out in products(plan, model):
+        s = pos.act[a] + pos.act[b] - pos.act[out]
+        if _clamp(s, lo_hi) != s:
+            bad.append(f"{node}: product shift {s} outside [{lo_hi[0]}, {lo_hi[1]}]")
+    return bad
 
 
 def _scalar(name, value, dtype):

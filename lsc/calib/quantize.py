@@ -38,11 +38,12 @@ bit-identical, tests/compiler/test_stock_ort.py).
 from __future__ import annotations
 
 
+import dataclasses
 import logging
 import os
 import time
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Any, Callable, Mapping
 
 import numpy as np
 import onnx
@@ -50,6 +51,7 @@ import onnx
 from lsc.calib import avis, bias_correction, equalization, fixpos, qdq, selection
 from lsc.calib.observer_chain import ObserverChain, observer_session
 from lsc.calib.observers import AbsHistogram, ChannelMean, ErrorMeter, spatial_variance_terms
+from lsc.calib.reconstruct import DEFAULT_ITERS as RECONSTRUCT_ITERS
 from lsc.calib.sources import CalibSource, content_key
 from lsc.errors import LscInputError
 from lsc.ir.graph import model_like
@@ -77,10 +79,21 @@ class QuantConfig:
     # off by default, on ``sensitivity_samples`` of the held-out evaluation candidates.
     sensitivity: bool = False
     sensitivity_samples: int = 4
+    # Layer-wise reconstruction of the weight rounding (lsc.calib.reconstruct, AdaRound;
+    # ``lsc compile --reconstruct``) between the fix positions and bias correction.
+    reconstruct: bool = False
+    reconstruct_iters: int = RECONSTRUCT_ITERS
     # The backend's QuantScheme.finalize: rewrites the quantized model so ORT computes the
     # backend's own arithmetic and returns entries merged into report.json ``quantization``
     # (the DPU's: the DPU-exact rewrite, ``dpu_exact`` counts and ``fix_pos``). None: plain QDQ.
     finalize: Callable[[onnx.ModelProto], tuple[onnx.ModelProto, dict]] | None = None
+    # The backend's QuantScheme.act_rules (activation op type → ActPositionRule): the fix
+    # positions satisfy them (qdq.resolve_positions). Empty: no activation rule.
+    act_rules: Mapping[str, Any] = field(default_factory=dict)
+    # Output-aware fix positions (lsc.calib.position_refine; ``lsc compile
+    # --refine-positions``): ±1 per position group, scored on its consumer block.
+    refine_positions: bool = False
+    refine_samples: int = 4
 
     def validate(self) -> None:
         if self.method not in selection.METHODS:
@@ -92,6 +105,9 @@ class QuantConfig:
             raise LscInputError(f"equalization must be auto, on or off, got {self.equalization!r}")
         if self.size <= 0:
             raise LscInputError(f"--calib-size must be positive, got {self.size}")
+        if self.reconstruct_iters <= 0:
+            raise LscInputError(f"--reconstruct-iters must be positive, got "
+                                f"{self.reconstruct_iters}")
 
 
 @dataclass
@@ -191,6 +207,7 @@ def _select(model, plan, source: CalibSource, cfg: QuantConfig, say):
         for i, feed in source.iter_feeds():
             keys[i] = content_key(feed)
             sc = avis.score(run, layers, feed)
+            _check_finite(sc, layers, source.ids[i])
             rows[i] = {"score": sc.score, "excess": sc.excess,
                        "input_variance": avis.input_variance(feed)}
             terms[i] = sc.terms
@@ -218,6 +235,18 @@ def _select(model, plan, source: CalibSource, cfg: QuantConfig, say):
             say(f"calibration: warning: only {len(picked)} of the {len(idx)} candidates are "
                 f"usable (asked for {cfg.size}; the others are uniform frames)")
     return picked, keys, rows, shortfall if cfg.method != "random" else None
+
+
+def _check_finite(sc, layers: list[str], input_id: str) -> None:
+    """LscInputError when the float model's activations overflow on a calibration input (a
+    score, i.e. a spatial variance, that is not finite): no int8 scale can represent them."""
+    if np.isfinite(sc.score) and np.isfinite(sc.excess):
+        return
+    bad = [t for t, v in zip(layers, sc.terms) if not np.isfinite(v)]
+    where = f"at {bad[0]!r}" + (f" and {len(bad) - 1} more layer(s)" if len(bad) > 1 else "")
+    raise LscInputError(f"calibration: the float model's activations overflow on input "
+                        f"{input_id} ({where}: spatial variance not finite in float32); the "
+                        f"model is numerically broken for these inputs, check its weights and export")
 
 
 def _fill_shortfall(rows, idx, keys, ok, cfg, say) -> dict | None:
@@ -320,15 +349,53 @@ def _shipped(qmodel, cfg):
     return cfg.finalize(qmodel)
 
 
+def _reconstruct(model, plan, pos, source, picked, cfg, ref_outputs, eval_feeds):
+    """(the float model with the learned weight rounding written in, report section) or
+    (``model``, None) without ``cfg.reconstruct`` (lsc.calib.reconstruct)."""
+    if not cfg.reconstruct or not plan.convs:
+        return model, None
+    from lsc.calib import reconstruct
+
+    th = _threads(cfg)
+
+    def build(fm):
+        return qdq.build(fm, plan, pos)
+    score = ((lambda fm: _error(_shipped(build(fm)[0], cfg)[0], ref_outputs, eval_feeds, th))
+             if eval_feeds else None)
+    return reconstruct.reconstruct(
+        model, plan, pos, build, lambda: (f for _, f in source.iter_feeds(picked)),
+        lambda m, names: _runner(m, names, th), score,
+        reconstruct.ReconConfig(iters=cfg.reconstruct_iters, seed=cfg.seed), log.info)
+
+
+def _refine_positions(model, plan, pos, source, picked, cfg, ref_outputs, eval_feeds):
+    """(refined positions, report section) or (``pos``, None) without
+    ``cfg.refine_positions`` (lsc.calib.position_refine); guarded by the held-out output
+    error of the shipped form when there are evaluation images."""
+    if not cfg.refine_positions:
+        return pos, None
+    from lsc.calib import position_refine
+
+    th = _threads(cfg)
+    score = ((lambda p: _error(_shipped(qdq.build(model, plan, p)[0], cfg)[0], ref_outputs,
+                               eval_feeds, th)) if eval_feeds else None)
+    return position_refine.refine(
+        model, plan, pos, cfg.fixpos, cfg.act_rules, (f for _, f in source.iter_feeds(picked)),
+        position_refine.RefineConfig(samples=cfg.refine_samples, threads=th), score, log.info)
+
+
 def _variant(model, plan, source, picked, cfg, ref_outputs, eval_feeds):
     """Passes 2-4 for one float model (plain or equalized). Every output error (before and
     after bias correction, the bias-correction guard's per-sweep scores and hence the
     equalization decision) is measured on the shipped form of the candidate, i.e. after
     ``cfg.finalize`` when one is given."""
     hists, fp_means, scores = _statistics(model, plan, source, picked, cfg)
-    pos = qdq.resolve_positions(plan, model, hists, cfg.fixpos)
-    q0, info0 = qdq.build(model, plan, pos)
+    pos = qdq.resolve_positions(plan, model, hists, cfg.fixpos, cfg.act_rules)
+    pos, refined = _refine_positions(model, plan, pos, source, picked, cfg, ref_outputs,
+                                     eval_feeds)
     th = _threads(cfg)
+    fmodel, recon = _reconstruct(model, plan, pos, source, picked, cfg, ref_outputs, eval_feeds)
+    q0, info0 = qdq.build(fmodel, plan, pos)
     f0 = _shipped(q0, cfg)
     err0 = _error(f0[0], ref_outputs, eval_feeds, th)
     section = {"enabled": cfg.bias_correction}
@@ -339,16 +406,17 @@ def _variant(model, plan, source, picked, cfg, ref_outputs, eval_feeds):
         scorer = ((lambda qm: _error(_shipped(qm, cfg)[0], ref_outputs, eval_feeds, th))
                   if eval_feeds else None)
         deltas, bc = bias_correction.correct(
-            lambda d: qdq.build(model, plan, pos, d), model, plan.convs, fp_means, feeds,
+            lambda d: qdq.build(fmodel, plan, pos, d), fmodel, plan.convs, fp_means, feeds,
             lambda m, names: _runner(m, names, th), cfg.bias_correction_sweeps, scorer)
         if deltas is not None:
-            qmodel, info = qdq.build(model, plan, pos, deltas)
+            qmodel, info = qdq.build(fmodel, plan, pos, deltas)
             final = _shipped(qmodel, cfg)
             err = _error(final[0], ref_outputs, eval_feeds, th)
         section.update(bc)
     return {"model": qmodel, "info": info, "positions": pos, "scores": scores,
             "bias_correction": section, "error": err, "error_before_bc": err0,
-            "final": final, "float_model": model,
+            "final": final, "float_model": model, "reconstruction": recon,
+            "position_refinement": refined,
             "hists": {t: h.amax for t, h in hists.items()}}
 
 
@@ -391,12 +459,16 @@ def quantize(model: onnx.ModelProto, dpu_nodes: set[str], source: CalibSource,
         eq_stats["skipped"] = "no evaluation images (eval_samples = 0)"
         pairs = []
     plain = None
+    # --reconstruct with equalization auto: decide on the candidates without reconstruction
+    # (reconstructing both would double its cost), then reconstruct the chosen one.
+    dcfg = (dataclasses.replace(cfg, reconstruct=False)
+            if cfg.reconstruct and pairs and cfg.equalization == "auto" else cfg)
     if cfg.equalization != "on" or not pairs:
-        plain = _variant(model, plan, source, picked, cfg, ref_outputs, eval_feeds)
+        plain = _variant(model, plan, source, picked, dcfg, ref_outputs, eval_feeds)
     chosen = plain
     if pairs:
         eq_model, st = equalization.equalize(model, plan.dpu_nodes)
-        eq = _variant(eq_model, plan, source, picked, cfg, ref_outputs, eval_feeds)
+        eq = _variant(eq_model, plan, source, picked, dcfg, ref_outputs, eval_feeds)
         eq_stats.update(st)
         eq_stats["output_error_with"] = eq["error"]
         if plain is not None:
@@ -405,6 +477,9 @@ def quantize(model: onnx.ModelProto, dpu_nodes: set[str], source: CalibSource,
             chosen = eq
             eq_stats["applied"] = True
     result = chosen
+    if dcfg is not cfg:
+        result = _variant(eq_model if eq_stats["applied"] else model, plan, source, picked, cfg,
+                          ref_outputs, eval_feeds)
 
     layers = plan.score_layers()
     cand = []
@@ -432,6 +507,9 @@ def quantize(model: onnx.ModelProto, dpu_nodes: set[str], source: CalibSource,
         "adjustments": result["positions"].adjustments,
         "bias_saturated": info["bias_saturated"],
         "bias_correction": result["bias_correction"],
+        **({"reconstruction": result["reconstruction"]} if result["reconstruction"] else {}),
+        **({"position_refinement": result["position_refinement"]}
+           if result["position_refinement"] else {}),
         "equalization": eq_stats,
         "output_error": {"metric": "mean relative L2 over model outputs, INT8 vs FP32",
                          "int8_vs_fp32": result["error"],

@@ -37,6 +37,9 @@ class CompileOptions:
     dump_after: Path | None = None
     fidelity_samples: int = 8
     sensitivity: bool = False        # --sensitivity: per-layer analysis (lsc.calib.sensitivity)
+    reconstruct: bool = False        # --reconstruct: learned weight rounding (lsc.calib.reconstruct)
+    reconstruct_iters: int | None = None  # --reconstruct-iters; None: the default (__post_init__)
+    refine_positions: bool = False   # --refine-positions: output-aware fix positions
     debug: bool = False
 
     preprocess_given: bool = field(default=False, init=False, repr=False, compare=False)
@@ -46,6 +49,9 @@ class CompileOptions:
         object.__setattr__(self, "preprocess_given", given)
         if self.preprocess is None:
             object.__setattr__(self, "preprocess", DEFAULT_PREPROCESS)
+        if self.reconstruct_iters is None:
+            from lsc.calib.reconstruct import DEFAULT_ITERS
+            object.__setattr__(self, "reconstruct_iters", DEFAULT_ITERS)
 
     def resolved_out_dir(self) -> Path:
         if self.out_dir is not None:
@@ -63,6 +69,8 @@ class CompileOptions:
                 and self.calib_size > self.calib_pool):
             raise LscInputError(f"--calib-size {self.calib_size} is larger than --calib-pool "
                                 f"{self.calib_pool}")
+        if self.reconstruct_iters is not None and self.reconstruct_iters <= 0:
+            raise LscInputError(f"--reconstruct-iters must be positive, got {self.reconstruct_iters}")
         if self.equalization not in ("auto", "on", "off"):
             raise LscInputError(f"--equalization {self.equalization!r}: choose auto, on or off")
         if self.preprocess_given and self.calib is None:

@@ -75,7 +75,9 @@ def compile_model(opts: CompileOptions, log: Callable[[str], None] = print) -> C
     synthetic_pool = opts.calib_pool or max(DEFAULT_CALIB_POOL, 2 * size)
     qcfg = QuantConfig(method=opts.calib_method or DEFAULT_CALIB_METHOD, size=size,
                        seed=opts.seed, bias_correction=opts.bias_correction,
-                       equalization=opts.equalization, sensitivity=opts.sensitivity)
+                       equalization=opts.equalization, sensitivity=opts.sensitivity,
+                       reconstruct=opts.reconstruct, reconstruct_iters=opts.reconstruct_iters,
+                       refine_positions=opts.refine_positions)
     qcfg.validate()
     stages = _Stages()
 
@@ -114,7 +116,7 @@ def compile_model(opts: CompileOptions, log: Callable[[str], None] = print) -> C
             f"({scheme.name})")
         finalize = (None if scheme.finalize is None else
                     lambda m, fin=scheme.finalize: fin(m, partition=part))
-        qcfg = dataclasses.replace(qcfg, finalize=finalize)
+        qcfg = dataclasses.replace(qcfg, finalize=finalize, act_rules=scheme.act_rules)
         qres = stages.timed("quantize", quantize, optimized, part.nodes_on(Device.DPU), source,
                             qcfg, log)
         qmodel, quant_sections = qres.model, qres.report_sections
@@ -245,4 +247,6 @@ def _options_json(opts: CompileOptions, pass_names: list[str], qcfg, backend: st
             "calib_size": qcfg.size, "seed": opts.seed, "preprocess": opts.preprocess,
             "bias_correction": opts.bias_correction, "equalization": opts.equalization,
             "passes": pass_names, "legalize": opts.legalize,
-            "silu_compensation": opts.silu_compensation, "sensitivity": opts.sensitivity}
+            "silu_compensation": opts.silu_compensation, "sensitivity": opts.sensitivity,
+            "reconstruct": opts.reconstruct, "reconstruct_iters": opts.reconstruct_iters,
+            "refine_positions": opts.refine_positions}

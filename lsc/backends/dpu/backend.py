@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import onnx
 
-from lsc.backends.dpu import agreement, container, cycle_model, isa, lowering, memory_plan
+from lsc.backends.dpu import agreement, container, cycle_model, hazards, isa, lowering, memory_plan
 from lsc.backends.dpu.arch import Arch, arch_from_data
 from lsc.backends.dpu.layers import ActLayer, ConvLayer, DwConvLayer, Layer
 from lsc.backends.dpu.simulator import Simulator
@@ -24,6 +24,7 @@ from lsc.errors import LscInputError
 from lsc.ir.partition import PartitionResult
 
 ROUNDING_CODES = {"dpu": 0, "even": 1}
+SCHEDULES = {"overlapped": True, "serial": False}     # Tiler double_buffer (docs/isa.md)
 
 
 class XmodelCompiler:
@@ -44,7 +45,8 @@ class XmodelCompiler:
 
         cfg keys: ``rounding`` "dpu" (DPU_ROUND, default) or "even" (half to even, ORT's
         QuantizeLinear); ``hardswish`` "dpu" (relu6(x+3)·2731/2^14, default) or "exact"
-        (exact /6, the reference's arithmetic); ``clock_mhz``, ``ddr_gbps``. With ``partition``
+        (exact /6, the reference's arithmetic); ``clock_mhz``, ``ddr_gbps`` (cycle-model overrides);
+        ``schedule`` "overlapped" (double-buffered tiles, default) or "serial". With ``partition``
         (a ``PartitionResult``; report.json's dict form is read back with ``from_json``) the
         lowering lowers its DPU nodes and nothing else: one it cannot lower is an
         LscInternalError, and ``dpu_subgraphs`` reports both counts (equal, checked by
@@ -66,7 +68,10 @@ class XmodelCompiler:
                 seg.layers = [_exact_hard_act(la) for la in seg.layers]
         layers = [la for s in low.segments for la in s.layers]
         views = memory_plan.concat_views(low.tensors, layers)
-        tiler = Tiler(self.arch, low.tensors, views, ROUNDING_CODES[rounding])
+        schedule = cfg.get("schedule", "overlapped")
+        if schedule not in SCHEDULES:
+            raise LscInputError(f"schedule must be one of {sorted(SCHEDULES)}, got {schedule!r}")
+        tiler = Tiler(self.arch, low.tensors, views, ROUNDING_CODES[rounding], SCHEDULES[schedule])
         sg_json, cpu_blob, lid = [], b"", 0
         layer_names = {}
         for seg in low.segments:
@@ -98,11 +103,14 @@ class XmodelCompiler:
         n_bytes = len(tiler.instrs) * isa.INSTR_BYTES
         pl = memory_plan.plan(n_bytes, low.tensors, views, layers, io_roots, tiler.refs)
         memory_plan.resolve(tiler.instrs, tiler.refs, pl)
+        hazards.assign_tokens(tiler.instrs)
         instr_bytes = isa.encode_stream(tiler.instrs)
-        est = cycle_model.estimate(tiler.instrs, layer_names, self.arch, cfg.get("clock_mhz"), cfg.get("ddr_gbps"))
+        arch = self.arch.with_overrides(cfg.get("clock_mhz"), cfg.get("ddr_gbps"))
+        est = cycle_model.estimate(tiler.instrs, layer_names, arch)
         meta = {"format": "lsc-xmodel", "target": self.arch.name, "rounding": rounding, "hardswish": hswish,
                 "banks": {"fmap": self.arch.fmap_bank_bytes, "wgt": self.arch.wgt_bank_bytes,
-                          "bias": self.arch.bias_bank_bytes},
+                          "bias": self.arch.bias_bank_bytes, "dw_wgt": self.arch.dw_wgt_bytes},
+                "timing": arch.timing(), "schedule": schedule,
                 "parallelism": {"pp": self.arch.pixel_parallel, "icp": self.arch.icp, "ocp": self.arch.ocp},
                 "source_sha256": hashlib.sha256(quantized_model.SerializeToString(deterministic=True)).hexdigest(),
                 "fallbacks": low.fallbacks, "partition_recorded": partition is not None}
@@ -126,7 +134,7 @@ class XmodelCompiler:
             "memory": {"regions": pl.to_json()["regions"], "arena_bytes": pl.arena_size,
                        "peak_workspace_bytes": pl.regions["WORK"][1], "sum_activation_bytes": pl.sum_activations,
                        "param_bytes": len(pl.param_blob), "tensors": pl.tensors},
-            "estimated_latency": est.to_json(), "rounding": rounding, "hardswish": hswish,
+            "estimated_latency": est.to_json(), "rounding": rounding, "hardswish": hswish, "schedule": schedule,
         }
         if partition is not None:
             report["dpu_subgraphs"] = agreement.check(partition, low)

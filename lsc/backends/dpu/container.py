@@ -17,11 +17,11 @@ import struct
 import zlib
 from dataclasses import dataclass
 
-from lsc.backends.dpu import isa
+from lsc.backends.dpu import hazards, isa
 from lsc.errors import LscInputError
 
 MAGIC = b"LSCXMDL\x00"
-VERSION = (1, 0)
+VERSION = (2, 0)                             # 2.0: dependency tokens (docs/xmodel-format.md)
 HEADER = struct.Struct("<8sHHIQII")          # magic, major, minor, n_sections, file_size, flags, crc
 ENTRY = struct.Struct("<IIQQII")             # type, reserved, offset, size, crc32, reserved
 SECTION_TYPES = {1: "META", 2: "SUBGRAPHS", 3: "INSTR", 4: "PARAMS", 5: "MEMPLAN", 6: "IOMAP", 7: "CPU_ONNX"}
@@ -175,6 +175,13 @@ def banks_of(meta: dict) -> tuple[int, int, int]:
             _int(_get(b, "bias", "META.banks"), "META.banks.bias", 1, 1 << 16))
 
 
+def dw_bank_of(meta: dict) -> int | None:
+    """META.banks.dw_wgt: the depthwise weight bank DWCONV weights must fit (None: not stated,
+    the whole WGT bank)."""
+    b = _get(meta, "banks", "META", dict)
+    return _int(b["dw_wgt"], "META.banks.dw_wgt", 1, 1 << 20) if "dw_wgt" in b else None
+
+
 def access_ranges(xm: XModel) -> tuple[list, list]:
     (po, ps), (io, isz), (wo, ws) = xm.region("PARAM"), xm.region("IO"), xm.region("WORK")
     return [(po, po + ps), (io, io + isz), (wo, wo + ws)], [(io, io + isz), (wo, wo + ws)]
@@ -204,8 +211,10 @@ def _validate(xm: XModel) -> None:
         raise _fail("PARAM region size differs from the parameter section")
     xm.instrs = isa.decode_stream(xm.instr_bytes)
     readable, writable = access_ranges(xm)
+    dw = dw_bank_of(meta)
     for i, ins in enumerate(xm.instrs):
-        isa.check(ins, i, banks, readable, writable)
+        isa.check(ins, i, banks, readable, writable, dw)
+    hazards.check(xm.instrs)
     tensors = {}
     for t in _get(mp, "tensors", "MEMPLAN", list):
         name = _get(t, "name", "MEMPLAN.tensors[]", str)
@@ -292,6 +301,21 @@ def parallelism_of(meta: dict) -> tuple[int, int, int]:
                  for k, d in (("pp", 8), ("icp", 16), ("ocp", 16)))
 
 
+#: META.timing keys (what the cycle model was run with; lsc.backends.dpu.arch.Arch.timing).
+TIMING_KEYS = ("clock_mhz", "ddr_gbps", "misc_pixel_parallel", "ddr_burst_bytes", "instruction_overhead_cycles")
+
+
+def timing_of(meta: dict) -> dict:
+    """META.timing (optional): each present key a positive number."""
+    t = meta.get("timing", {})
+    if not isinstance(t, dict) or set(t) - set(TIMING_KEYS):
+        raise _fail(f"META.timing must be an object with keys among {', '.join(TIMING_KEYS)}")
+    for k, v in t.items():
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v < 1e9:
+            raise _fail(f"META.timing.{k} must be a positive number, got {v!r:.40}")
+    return t
+
+
 def _opt_str(d: dict, key: str, what: str) -> None:
     if key in d and not isinstance(d[key], str):
         raise _fail(f"{what}.{key} must be a string, got {d[key]!r:.40}")
@@ -302,7 +326,8 @@ def _validate_consumer_fields(xm: XModel, tensors: dict) -> None:
     ``_validate`` already checked: types, ranges, required keys and cross-references."""
     meta, mp = xm.meta, xm.memplan
     parallelism_of(meta)
-    for key in ("target", "rounding", "hardswish"):
+    timing_of(meta)
+    for key in ("target", "rounding", "hardswish", "schedule"):
         _opt_str(meta, key, "META")
     for key in ("peak_workspace_bytes", "sum_activation_bytes"):
         _int(_get(mp, key, "MEMPLAN"), f"MEMPLAN.{key}", 0, 1 << 40)
@@ -312,6 +337,7 @@ def _validate_consumer_fields(xm: XModel, tensors: dict) -> None:
                                      and all(isinstance(x, int) and not isinstance(x, bool) for x in live)):
             raise _fail(f"tensor {name}: live must be null or [first, last] instruction indices")
     ids: set[int] = set()
+    known: set = set()        # tensors written so far: DPU entries and layer outputs
     for k, sg in enumerate(xm.subgraphs):
         _get(sg, "name", f"subgraph {k}", str)
         if sg["device"] == "CPU":
@@ -319,6 +345,7 @@ def _validate_consumer_fields(xm: XModel, tensors: dict) -> None:
         for e in sg["exits"]:
             if "raw" in e and not isinstance(e["raw"], bool):
                 raise _fail(f"subgraph {k} exit {e['name']!r}: raw must be true or false")
+        known.update(e["tensor"] for e in sg["entries"])
         for j, la in enumerate(sg["layers"]):
             what = f"subgraph {k} layer {j}"
             lid = _int(_get(la, "id", what), f"{what} id", 0, (1 << 16) - 1)
@@ -330,6 +357,10 @@ def _validate_consumer_fields(xm: XModel, tensors: dict) -> None:
             for t in _get(la, "inputs", what, list):
                 if not isinstance(t, str) or t not in tensors:
                     raise _fail(f"{what} reads tensor {t!r:.60}, absent from the memory plan")
+                if t not in known:
+                    raise _fail(f"{what} reads tensor {t!r:.60}, which no DPU entry or earlier "
+                                f"layer writes")
+            known.add(la.get("output"))
 
 
 def _check_onnx(raw: bytes, k: int, sg: dict) -> None:

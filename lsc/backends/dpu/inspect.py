@@ -5,17 +5,16 @@ from __future__ import annotations
 from collections import Counter
 
 from lsc.backends.dpu import isa
-from lsc.backends.dpu.arch import Arch
+from lsc.backends.dpu.arch import arch_from_meta
 from lsc.backends.dpu.backend import load_xmodel
-from lsc.backends.dpu.container import SECTION_TYPES, parallelism_of
+from lsc.backends.dpu.container import SECTION_TYPES
 from lsc.backends.dpu.cycle_model import estimate
 
 
 def inspect_json(path_or_bytes, clock_mhz: float | None = None, ddr_gbps: float | None = None) -> dict:
     xm = load_xmodel(path_or_bytes)
     sizes = xm.section_sizes
-    pp, icp, ocp = parallelism_of(xm.meta)      # validated by the reader
-    arch = Arch(pixel_parallel=pp, icp=icp, ocp=ocp)
+    arch = arch_from_meta(xm.meta)              # parallelism, banks, timing: validated by the reader
     names = {la["id"]: la["name"] for sg in xm.subgraphs for la in sg.get("layers", [])}
     est = estimate(xm.instrs, names, arch, clock_mhz, ddr_gbps)
     return {

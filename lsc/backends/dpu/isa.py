@@ -37,7 +37,26 @@ POOL_MODES = ("max", "avg")
 ELEW_KINDS = ("add", "mul")
 ROUNDING = ("dpu", "even")                      # rnd field: 0 half toward +inf, 1 half to even
 
-_COMMON = [("op", 0, 0, 8, False), ("layer", 0, 8, 16, False)]
+#: The engines (queues) of the machine, by the bit they have in ``dep_wait`` / ``dep_signal``.
+ENGINES = ("LOAD", "SAVE", "CONV", "MISC")
+#: Which engine runs each opcode (END is the barrier at the end of a subgraph, on no engine).
+ENGINE_OF: dict[str, str | None] = {
+    "END": None, "LOAD": "LOAD", "SAVE": "SAVE", "CONV": "CONV", "DECONV": "CONV",
+    "DWCONV": "MISC", "POOL": "MISC", "ELEW": "MISC", "UPSAMPLE": "MISC", "ACT": "MISC",
+}
+
+#: Hardware limits the operand checks enforce beyond the field widths (docs/isa.md, "Limits").
+#: ELEW add input shifts and output shift: the ranges AMD Quark's fix-position refinement keeps
+#: eltwise add shifts in (read 0..7, write -7..25; /work/shared/reference/dpu-target.md);
+#: lsc applies the same output range to ELEW mul (an assumption: no public figure for mul).
+ELEW_SHIFT_IN = (0, 7)
+ELEW_SHIFT_OUT = (-7, 25)
+
+#: Dependency tokens (docs/isa.md "Engines and dependency tokens"): word 5 bits 24..31 of every
+#: instruction, free in every opcode's layout. ``dep_wait`` bit e: take one token from engine e
+#: before starting; ``dep_signal`` bit e: give one token to engine e on completion.
+_DEPS = [("dep_wait", 5, 24, 4, False), ("dep_signal", 5, 28, 4, False)]
+_COMMON = [("op", 0, 0, 8, False), ("layer", 0, 8, 16, False)] + _DEPS
 _CONV = _COMMON + [
     ("act", 0, 24, 3, False), ("rnd", 0, 27, 1, False),
     ("in_addr", 1, 0, 20, False), ("kh", 1, 20, 6, False), ("kw", 1, 26, 6, False),
@@ -197,11 +216,6 @@ def _bad(index: int, op: str, msg: str) -> LscInputError:
     return LscInputError(f"instruction {index} ({op}): {msg}")
 
 
-def _span(index, op, what, addr, nbytes, limit):
-    if nbytes <= 0 or addr < 0 or addr + nbytes > limit:
-        raise _bad(index, op, f"{what} [{addr}, {addr + nbytes}) outside its bank of {limit} bytes")
-
-
 def _act_rules(index: int, op: str, act: int, cut: int, pos: int) -> None:
     """Operand rules of the activation table (``cut`` = the effective rounding shift)."""
     exact = (Act.HARDSWISH_EXACT, Act.HARDSIGMOID_EXACT)
@@ -213,111 +227,190 @@ def _act_rules(index: int, op: str, act: int, cut: int, pos: int) -> None:
         raise _bad(index, op, "hard-swish/sigmoid need act_pos + guard bits >= 0")
 
 
-def check(ins: Instr, index: int, banks: tuple[int, int, int],
-          readable: list[tuple[int, int]], writable: list[tuple[int, int]]) -> None:
-    """Raise LscInputError unless every operand of ``ins`` stays inside its bank/region.
+@dataclass(frozen=True)
+class Span:
+    """Bytes one instruction reads or writes: ``count`` rows of ``length`` bytes, ``stride``
+    apart, from ``addr`` in ``space`` (a bank of ``BANKS`` or "DDR", the arena)."""
 
-    ``banks`` = (FMAP, WGT, BIAS) sizes in bytes; ``readable``/``writable`` are arena
-    [start, end) ranges LOAD may read and SAVE may write.
-    """
-    op, f = ins.op, ins.f
-    fmap, wgt, bias = banks
-    if op == "END":
-        return
-    if op in ("LOAD", "SAVE"):
-        if f["bank"] >= len(BANKS):
-            raise _bad(index, op, f"bank {f['bank']} does not exist")
-        limit = banks[f["bank"]]
-        cnt, ln = f["count"], f["length"]
-        if cnt == 0 or ln == 0:
-            raise _bad(index, op, "empty transfer")
-        if cnt > 1 and (f["ddr_stride"] < ln or f["bank_stride"] < ln):
-            raise _bad(index, op, "stride smaller than row length")
-        _span(index, op, "bank range", f["bank_addr"], (cnt - 1) * f["bank_stride"] + ln, limit)
-        lo, hi = f["ddr_addr"], f["ddr_addr"] + (cnt - 1) * f["ddr_stride"] + ln
-        ranges = readable if op == "LOAD" else writable
-        if not any(a <= lo and hi <= b for a, b in ranges):
-            raise _bad(index, op, f"arena range [{lo}, {hi}) outside the regions it may "
-                                  f"{'read' if op == 'LOAD' else 'write'}")
-        return
-    if op in ("CONV", "DWCONV", "DECONV"):
-        kh, kw, sh, sw = f["kh"], f["kw"], f["stride_h"], f["stride_w"]
-        ih, iw, ic, oc = f["in_h"], f["in_w"], f["in_c"], f["out_c"]
-        if min(kh, kw, sh, sw, ih, iw, ic, oc) < 1:
-            raise _bad(index, op, "zero kernel, stride or tile dimension")
-        if f["act"] >= len(ACTS):
-            raise _bad(index, op, f"unknown activation {f['act']}")
-        if op == "DECONV":
-            if (kh, kw) != (sh, sw) or any(f[p] for p in ("pad_t", "pad_b", "pad_l", "pad_r")):
-                raise _bad(index, op, "DECONV needs kernel == stride and no padding")
-            oh, ow = ih * sh, iw * sw
-        else:
-            if f["pad_t"] >= kh or f["pad_b"] >= kh or f["pad_l"] >= kw or f["pad_r"] >= kw:
-                raise _bad(index, op, "padding not below the kernel size")
-            oh = conv_out(ih, kh, sh, f["pad_t"], f["pad_b"])
-            ow = conv_out(iw, kw, sw, f["pad_l"], f["pad_r"])
-        if (oh, ow) != (f["out_h"], f["out_w"]) or oh < 1 or ow < 1:
-            raise _bad(index, op, f"output tile {f['out_h']}x{f['out_w']} does not follow from the input "
-                                  f"(expected {oh}x{ow})")
-        if op == "DWCONV" and ic != oc:
-            raise _bad(index, op, "depthwise needs in_c == out_c")
-        wbytes = oc * kh * kw * (1 if op == "DWCONV" else ic)
-        _span(index, op, "input tile", f["in_addr"], ih * iw * ic, fmap)
-        _span(index, op, "output tile", f["out_addr"], oh * ow * oc, fmap)
-        _span(index, op, "weights", f["wgt_addr"], wbytes, wgt)
-        _span(index, op, "bias", f["bias_addr"], 4 * oc, bias)
-        sb, cut = f["shift_bias"], f["shift_cut"]
-        if sb < 0 and cut - sb > 16:
-            raise _bad(index, op, f"shift_bias {sb} needs shift_cut - shift_bias <= 16")
-        _act_rules(index, op, f["act"], cut - min(sb, 0), f["act_pos"])
-        return
-    if op == "POOL":
-        kh, kw, sh, sw = f["kh"], f["kw"], f["stride_h"], f["stride_w"]
-        ih, iw, c = f["in_h"], f["in_w"], f["c"]
-        if min(kh, kw, sh, sw, ih, iw, c) < 1 or f["mode"] >= len(POOL_MODES):
-            raise _bad(index, op, "zero kernel/stride/dimension or unknown mode")
+    space: str
+    write: bool
+    addr: int
+    count: int
+    length: int
+    stride: int
+    what: str
+
+    @property
+    def end(self) -> int:
+        return self.addr + (self.count - 1) * self.stride + self.length
+
+
+def _flat(space: str, write: bool, addr: int, n: int, what: str) -> Span:
+    return Span(space, write, addr, 1, n, n, what)
+
+
+def _conv_spans(op: str, f: dict) -> tuple[Span, ...]:
+    oc, kh, kw = f["out_c"], f["kh"], f["kw"]
+    wbytes = oc * kh * kw * (1 if op == "DWCONV" else f["in_c"])
+    return (_flat("FMAP", False, f["in_addr"], f["in_h"] * f["in_w"] * f["in_c"], "input tile"),
+            _flat("WGT", False, f["wgt_addr"], wbytes, "depthwise weights" if op == "DWCONV" else "weights"),
+            _flat("BIAS", False, f["bias_addr"], 4 * oc, "bias"),
+            _flat("FMAP", True, f["out_addr"], f["out_h"] * f["out_w"] * oc, "output tile"))
+
+
+def _move_spans(op: str, f: dict) -> tuple[Span, ...]:
+    load = op == "LOAD"
+    bank = BANKS[f["bank"]] if f["bank"] < len(BANKS) else f"bank{f['bank']}"
+    return (Span("DDR", not load, f["ddr_addr"], f["count"], f["length"], f["ddr_stride"], "arena range"),
+            Span(bank, load, f["bank_addr"], f["count"], f["length"], f["bank_stride"], "bank range"))
+
+
+#: Operand spans per opcode (one fact: the bank checks, the hazard check and the cycle model's
+#: traffic all read them).
+_SPANS = {
+    "END": lambda op, f: (),
+    "LOAD": _move_spans, "SAVE": _move_spans,
+    "CONV": _conv_spans, "DWCONV": _conv_spans, "DECONV": _conv_spans,
+    "POOL": lambda op, f: (_flat("FMAP", False, f["in_addr"], f["in_h"] * f["in_w"] * f["c"], "input tile"),
+                           _flat("FMAP", True, f["out_addr"], f["out_h"] * f["out_w"] * f["c"], "output tile")),
+    "ELEW": lambda op, f: (_flat("FMAP", False, f["a_addr"], f["n"], "input a"),
+                           _flat("FMAP", False, f["b_addr"], f["c"] if f["bcast"] else f["n"], "input b"),
+                           _flat("FMAP", True, f["out_addr"], f["n"], "output")),
+    "ACT": lambda op, f: (_flat("FMAP", False, f["in_addr"], f["n"], "input"),
+                          _flat("FMAP", True, f["out_addr"], f["n"], "output")),
+    "UPSAMPLE": lambda op, f: (
+        _flat("FMAP", False, f["in_addr"], f["in_h"] * f["in_w"] * f["c"], "input tile"),
+        _flat("FMAP", True, f["out_addr"], f["in_h"] * f["fh"] * f["in_w"] * f["fw"] * f["c"], "output tile")),
+}
+
+
+def operands(ins: Instr) -> tuple[Span, ...]:
+    """Every byte range ``ins`` reads or writes (after ``check`` accepted it)."""
+    return _SPANS[ins.op](ins.op, ins.f)
+
+
+def _conv_rules(index: int, op: str, f: dict) -> None:
+    kh, kw, sh, sw = f["kh"], f["kw"], f["stride_h"], f["stride_w"]
+    ih, iw, ic, oc = f["in_h"], f["in_w"], f["in_c"], f["out_c"]
+    if min(kh, kw, sh, sw, ih, iw, ic, oc) < 1:
+        raise _bad(index, op, "zero kernel, stride or tile dimension")
+    if f["act"] >= len(ACTS):
+        raise _bad(index, op, f"unknown activation {f['act']}")
+    if op == "DECONV":
+        if (kh, kw) != (sh, sw) or any(f[p] for p in ("pad_t", "pad_b", "pad_l", "pad_r")):
+            raise _bad(index, op, "DECONV needs kernel == stride and no padding")
+        oh, ow = ih * sh, iw * sw
+    else:
         if f["pad_t"] >= kh or f["pad_b"] >= kh or f["pad_l"] >= kw or f["pad_r"] >= kw:
             raise _bad(index, op, "padding not below the kernel size")
         oh = conv_out(ih, kh, sh, f["pad_t"], f["pad_b"])
         ow = conv_out(iw, kw, sw, f["pad_l"], f["pad_r"])
-        if (oh, ow) != (f["out_h"], f["out_w"]) or oh < 1 or ow < 1:
-            raise _bad(index, op, f"output tile {f['out_h']}x{f['out_w']} does not follow from the input")
-        _span(index, op, "input tile", f["in_addr"], ih * iw * c, fmap)
-        _span(index, op, "output tile", f["out_addr"], oh * ow * c, fmap)
-        return
-    if op == "ELEW":
-        n, c = f["n"], f["c"]
-        if n < 1 or f["kind"] >= len(ELEW_KINDS) or f["act"] > Act.RELU:
-            raise _bad(index, op, "empty tile, unknown kind or activation other than none/relu")
-        if f["bcast"] and (c < 1 or n % c):
-            raise _bad(index, op, "broadcast needs n to be a multiple of c")
-        _span(index, op, "input a", f["a_addr"], n, fmap)
-        _span(index, op, "input b", f["b_addr"], c if f["bcast"] else n, fmap)
-        _span(index, op, "output", f["out_addr"], n, fmap)
-        return
-    if op == "ACT":
-        if f["n"] < 1:
-            raise _bad(index, op, "empty tile")
-        if f["act"] >= len(ACTS):
-            raise _bad(index, op, f"unknown activation {f['act']}")
-        _act_rules(index, op, f["act"], f["shift_cut"], f["act_pos"])
-        _span(index, op, "input", f["in_addr"], f["n"], fmap)
-        _span(index, op, "output", f["out_addr"], f["n"], fmap)
-        return
-    if op == "UPSAMPLE":
-        ih, iw, c, fh, fw = f["in_h"], f["in_w"], f["c"], f["fh"], f["fw"]
-        if min(ih, iw, c, fh, fw) < 1:
-            raise _bad(index, op, "zero dimension or factor")
-        _span(index, op, "input tile", f["in_addr"], ih * iw * c, fmap)
-        _span(index, op, "output tile", f["out_addr"], ih * fh * iw * fw * c, fmap)
-        return
-    raise _bad(index, op, "no operand rule")  # unreachable: decode only yields known opcodes
+    if (oh, ow) != (f["out_h"], f["out_w"]) or oh < 1 or ow < 1:
+        raise _bad(index, op, f"output tile {f['out_h']}x{f['out_w']} does not follow from the input "
+                              f"(expected {oh}x{ow})")
+    if op == "DWCONV" and ic != oc:
+        raise _bad(index, op, "depthwise needs in_c == out_c")
+    sb, cut = f["shift_bias"], f["shift_cut"]
+    if sb < 0 and cut - sb > 16:
+        raise _bad(index, op, f"shift_bias {sb} needs shift_cut - shift_bias <= 16")
+    _act_rules(index, op, f["act"], cut - min(sb, 0), f["act_pos"])
+
+
+def _move_rules(index: int, op: str, f: dict) -> None:
+    if f["bank"] >= len(BANKS):
+        raise _bad(index, op, f"bank {f['bank']} does not exist")
+    if f["count"] == 0 or f["length"] == 0:
+        raise _bad(index, op, "empty transfer")
+    if f["count"] > 1 and (f["ddr_stride"] < f["length"] or f["bank_stride"] < f["length"]):
+        raise _bad(index, op, "stride smaller than row length")
+
+
+def _pool_rules(index: int, op: str, f: dict) -> None:
+    kh, kw, sh, sw = f["kh"], f["kw"], f["stride_h"], f["stride_w"]
+    if min(kh, kw, sh, sw, f["in_h"], f["in_w"], f["c"]) < 1 or f["mode"] >= len(POOL_MODES):
+        raise _bad(index, op, "zero kernel/stride/dimension or unknown mode")
+    if f["pad_t"] >= kh or f["pad_b"] >= kh or f["pad_l"] >= kw or f["pad_r"] >= kw:
+        raise _bad(index, op, "padding not below the kernel size")
+    oh = conv_out(f["in_h"], kh, sh, f["pad_t"], f["pad_b"])
+    ow = conv_out(f["in_w"], kw, sw, f["pad_l"], f["pad_r"])
+    if (oh, ow) != (f["out_h"], f["out_w"]) or oh < 1 or ow < 1:
+        raise _bad(index, op, f"output tile {f['out_h']}x{f['out_w']} does not follow from the input")
+
+
+def _elew_rules(index: int, op: str, f: dict) -> None:
+    n, c = f["n"], f["c"]
+    if n < 1 or f["kind"] >= len(ELEW_KINDS) or f["act"] > Act.RELU:
+        raise _bad(index, op, "empty tile, unknown kind or activation other than none/relu")
+    if f["bcast"] and (c < 1 or n % c):
+        raise _bad(index, op, "broadcast needs n to be a multiple of c")
+    lo, hi = ELEW_SHIFT_IN
+    if not (lo <= f["shift_a"] <= hi and lo <= f["shift_b"] <= hi):
+        raise _bad(index, op, f"input shifts {f['shift_a']}, {f['shift_b']} outside the eltwise range [{lo}, {hi}]")
+    lo, hi = ELEW_SHIFT_OUT
+    if not lo <= f["shift_out"] <= hi:
+        raise _bad(index, op, f"output shift {f['shift_out']} outside the eltwise range [{lo}, {hi}]")
+
+
+def _act_instr_rules(index: int, op: str, f: dict) -> None:
+    if f["n"] < 1:
+        raise _bad(index, op, "empty tile")
+    if f["act"] >= len(ACTS):
+        raise _bad(index, op, f"unknown activation {f['act']}")
+    _act_rules(index, op, f["act"], f["shift_cut"], f["act_pos"])
+
+
+def _upsample_rules(index: int, op: str, f: dict) -> None:
+    if min(f["in_h"], f["in_w"], f["c"], f["fh"], f["fw"]) < 1:
+        raise _bad(index, op, "zero dimension or factor")
+
+
+#: Field rules per opcode (before the operand spans are checked against banks and regions).
+_RULES = {"END": lambda i, op, f: None, "LOAD": _move_rules, "SAVE": _move_rules,
+          "CONV": _conv_rules, "DWCONV": _conv_rules, "DECONV": _conv_rules, "POOL": _pool_rules,
+          "ELEW": _elew_rules, "ACT": _act_instr_rules, "UPSAMPLE": _upsample_rules}
+
+
+def check(ins: Instr, index: int, banks: tuple[int, int, int],
+          readable: list[tuple[int, int]], writable: list[tuple[int, int]],
+          dw_wgt: int | None = None) -> None:
+    """Raise LscInputError unless every operand of ``ins`` stays inside its bank/region.
+
+    ``banks`` = (FMAP, WGT, BIAS) sizes in bytes; ``dw_wgt`` the depthwise weight bank (DWCONV
+    weights must lie in its first bytes of WGT; default: the whole WGT bank);
+    ``readable``/``writable`` are arena [start, end) ranges LOAD may read and SAVE may write.
+    """
+    op, f = ins.op, ins.f
+    _RULES[op](index, op, f)
+    limits = dict(zip(BANKS, banks))
+    for sp in operands(ins):
+        if sp.space == "DDR":
+            ranges = writable if sp.write else readable
+            if not any(a <= sp.addr and sp.end <= b for a, b in ranges):
+                raise _bad(index, op, f"arena range [{sp.addr}, {sp.end}) outside the regions it may "
+                                      f"{'write' if sp.write else 'read'}")
+            continue
+        dw = sp.what == "depthwise weights" and dw_wgt is not None
+        limit = dw_wgt if dw else limits[sp.space]
+        what = "depthwise weight bank" if dw else "bank"
+        if sp.addr < 0 or sp.length <= 0 or sp.end > limit:
+            raise _bad(index, op, f"{sp.what} [{sp.addr}, {sp.end}) outside its {what} of {limit} bytes")
 
 
 # ----------------------------------------------------------------------------- listing
 
+def deps_text(f: dict) -> str:
+    """The dependency tokens of an instruction as text ('' when it has none)."""
+    parts = [f"{word} {','.join(e for k, e in enumerate(ENGINES) if f.get(key, 0) >> k & 1)}"
+             for word, key in (("wait", "dep_wait"), ("signal", "dep_signal")) if f.get(key, 0)]
+    return f"  [{'; '.join(parts)}]" if parts else ""
+
+
 def asm(ins: Instr) -> str:
-    """One line of assembly for ``ins``."""
+    """One line of assembly for ``ins`` (its dependency tokens in brackets at the end)."""
+    return _asm(ins) + deps_text(ins.f)
+
+
+def _asm(ins: Instr) -> str:
     f, op = ins.f, ins.op
     head = f"{op:<8} L{f.get('layer', 0):<4}"
     if op == "END":

@@ -33,7 +33,7 @@ import onnx
 from onnx import helper
 
 from lsc.backends.dpu import capability as cap
-from lsc.backends.dpu import hard_act, kernels
+from lsc.backends.dpu import hard_act, isa, kernels, position_rules
 from lsc.backends.dpu.act import Act
 from lsc.backends.dpu.layers import (ActLayer, ConcatLayer, ConvLayer, DeconvLayer, DwConvLayer, ElewLayer,
                                      Layer, PadLayer, PoolLayer, SliceLayer, UpsampleLayer)
@@ -516,11 +516,9 @@ class _Lowerer:
         if not min(0, shift_cut - 16) <= shift_bias <= 15:
             raise _Skip(f"shift_bias {shift_bias} outside [min(0, shift_cut - 16), 15]", "quantization.shift_bias")
         cut = shift_cut - min(shift_bias, 0)
-        if act == Act.RELU6 and not 0 <= cut + opos <= 40:
-            raise _Skip(f"relu6 needs an accumulator position in [0, 40], got {cut + opos}",
-                        "quantization.act_pos")
-        if act.is_hard and not (0 <= opos + min(kernels.HS_GUARD, cut) and opos <= 31):
-            raise _Skip(f"{act.label} needs output position + guard bits >= 0 and position <= 31",
+        rule = position_rules.RULES.get(act)
+        if rule is not None and not rule.admits(opos, cut + opos):
+            raise _Skip(f"{position_rules.describe(act)}, got {opos} and {cut + opos}",
                         "quantization.act_pos")
 
     def standalone_act(self, node, out: TensorInfo, act: Act | None = None, src: TensorInfo | None = None) -> Layer:
@@ -533,15 +531,20 @@ class _Lowerer:
             raise _Skip("activation output shape differs from its input's", "shapes")
         shift_in = max(0, out.pos - x.pos)
         if act.is_hard:
-            shift_in = min(31, shift_in + 4)
-            if out.pos + kernels.HS_GUARD < 0 or out.pos > 31:
-                raise _Skip(f"{act.label} needs output position + guard bits >= 0 and position <= 31",
-                            "quantization.act_pos")
-        if shift_in > 31:
-            raise _Skip("activation input shift above 31", "quantization.shift_in")
+            shift_in = min(31, shift_in + kernels.HS_GUARD)
+        rule = position_rules.RULES.get(act)
+        if rule is not None and rule.acc[0] is not None:
+            shift_in = max(shift_in, rule.acc[0] - x.pos)     # the smallest accumulator it admits
+        if rule is not None and rule.in_shift_max is not None and out.pos - x.pos > rule.in_shift_max:
+            raise _Skip(f"{act.label} output position {out.pos} more than {rule.in_shift_max} above its "
+                        f"input's {x.pos}", "quantization.shift_in")
+        if shift_in > position_rules.SHIFT_IN_MAX:
+            raise _Skip(f"activation input shift {shift_in} above 31 (input position {x.pos}, output "
+                        f"position {out.pos})", "quantization.shift_in")
         cut = x.pos + shift_in - out.pos
-        if act == Act.RELU6 and x.pos + shift_in < 0:
-            raise _Skip("relu6 needs an input position >= 0", "quantization.act_pos")
+        if rule is not None and not rule.admits(out.pos, x.pos + shift_in):
+            raise _Skip(f"{position_rules.describe(act)}, got {out.pos} and {x.pos + shift_in}",
+                        "quantization.act_pos")
         if cut > 63:
             raise _Skip(f"activation rounding shift {cut} above 63", "quantization.shift_cut")
         return ActLayer(name=node.name, inputs=(x.name,), output=out.name, act=act, shift_in=shift_in,
@@ -607,16 +610,18 @@ class _Lowerer:
 
     @staticmethod
     def elew_shifts(op_type: str, apos: int, bpos: int, opos: int) -> dict:
-        """ELEW kind and shifts (5-bit input shifts, 7-bit signed output shift): quantization's."""
+        """ELEW kind and shifts within the eltwise engine's ranges (isa.ELEW_SHIFT_IN /
+        ELEW_SHIFT_OUT, docs/isa.md): quantization's."""
         if op_type == "Add":
             common = max(apos, bpos)
             f = {"op": 0, "shift_a": common - apos, "shift_b": common - bpos, "shift_out": common - opos}
-            if f["shift_a"] > 31 or f["shift_b"] > 31:
-                raise _Skip("eltwise input shifts above 31", "quantization.shift_in")
+            if max(f["shift_a"], f["shift_b"]) > isa.ELEW_SHIFT_IN[1]:
+                raise _Skip(f"eltwise input shifts above {isa.ELEW_SHIFT_IN[1]}", "quantization.shift_in")
         else:
             f = {"op": 1, "shift_a": 0, "shift_b": 0, "shift_out": apos + bpos - opos}
-        if not -64 <= f["shift_out"] <= 63:
-            raise _Skip("eltwise output shift outside [-64, 63]", "quantization.shift_out")
+        lo, hi = isa.ELEW_SHIFT_OUT
+        if not lo <= f["shift_out"] <= hi:
+            raise _Skip(f"eltwise output shift outside [{lo}, {hi}]", "quantization.shift_out")
         return f
 
     def pool(self, node, out: TensorInfo) -> Layer:

@@ -14,6 +14,7 @@ import onnx
 
 from lsc.backends.base import (Artifact, Backend, CompileRequest, QuantScheme, Runner, Stage,
                                TargetInfo, TensorSpec)
+from lsc.backends.dpu import position_rules
 from lsc.backends.dpu import target as dpu_target
 from lsc.errors import LscInputError
 
@@ -52,7 +53,8 @@ def _finalize(model: onnx.ModelProto, partition=None) -> tuple[onnx.ModelProto, 
     return out, extra
 
 
-SCHEME = QuantScheme("int8-pow2-per-tensor", power_of_two=True, per_tensor=True, finalize=_finalize)
+SCHEME = QuantScheme("int8-pow2-per-tensor", power_of_two=True, per_tensor=True, finalize=_finalize,
+                     act_rules=position_rules.BY_OP_TYPE)
 
 
 def _summary(d: dict, target: str) -> str:
@@ -90,6 +92,25 @@ class DpuRunner(Runner):
     def run(self, feeds: Mapping[str, np.ndarray], hook=None) -> dict[str, np.ndarray]:
         return self.simulator.run(dict(feeds), hook=hook)
 
+    def run_phases(self, feeds: Mapping[str, np.ndarray]):
+        """``run`` with wall-clock marks at each DPU subgraph's first instruction and END:
+        the spans between them are the simulator (accelerator), the rest host work."""
+        from time import perf_counter
+
+        from lsc.backends.base import Phase
+
+        starts = {sg["instr_start"] for sg in self.xmodel.subgraphs if sg["device"] == "DPU"}
+        marks = [perf_counter()]
+
+        def hook(step, ins, arena):
+            if step in starts or ins.op == "END":
+                marks.append(perf_counter())
+
+        out = self.run(feeds, hook=hook)
+        marks.append(perf_counter())
+        kinds = ["host" if k % 2 == 0 else "accelerator" for k in range(len(marks) - 1)]
+        return out, tuple(Phase(kind, b - a) for kind, a, b in zip(kinds, marks, marks[1:]))
+
 
 class DpuBackend(Backend):
     name = "dpu"
@@ -99,8 +120,10 @@ class DpuBackend(Backend):
     reference = "ort"
     options = {"rounding": "dpu (DPU_ROUND, default) | even (half to even, ORT's QuantizeLinear)",
                "hardswish": "dpu (relu6(x+3)*2731/2^14, default) | exact (x*relu6(x+3)/6)",
-               "clock_mhz": "DPU clock for the latency estimate",
-               "ddr_gbps": "DDR bandwidth for the latency estimate"}
+               "clock_mhz": "DPU clock in MHz for the latency estimate (default: the target file's)",
+               "ddr_gbps": "DDR bandwidth in GB/s the core draws, for the latency estimate (default: "
+                           "derived from the target file's AXI ports and SoC DDR)",
+               "schedule": "overlapped (double-buffered tiles, default) | serial"}
 
     def targets(self) -> list[TargetInfo]:
         return [TargetInfo(t.name, t.data["description"], t.name == dpu_target.DEFAULT_TARGET,
@@ -145,6 +168,12 @@ class DpuBackend(Backend):
         from lsc.backends.dpu.inspect import inspect_json, inspect_xmodel
 
         return inspect_xmodel(path, asm=asm), inspect_json(path)
+
+    def storage_map(self, path: Path, section=None):
+        from lsc.backends.dpu.backend import load_xmodel
+        from lsc.backends.dpu.storage_map import storage_map
+
+        return storage_map(load_xmodel(Path(path)), section)
 
     def per_layer_diff(self, out_dir: Path, reference: Backend, feeds: list[dict]):
         from lsc.backends.dpu.diff import compare

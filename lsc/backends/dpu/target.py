@@ -28,6 +28,7 @@ from pathlib import Path
 import onnx
 
 from lsc.backends.dpu import capability as cap
+from lsc.backends.dpu.arch import arch_from_data
 from lsc.backends.dpu.capability import GraphContext, Support
 from lsc.errors import LscInputError
 
@@ -35,8 +36,8 @@ TARGETS_DIR = Path(__file__).with_name("targets")
 DEFAULT_TARGET = "dpuczdx8g-isa1-b4096"
 SCHEMA_VERSION = 1
 
-_TOP_KEYS = {"schema_version", "name", "description", "sources", "notes", "parallelism", "banks",
-             "tensor_dtypes", "feature_maps", "engines", "activations"}
+_TOP_KEYS = {"schema_version", "name", "description", "sources", "notes", "parallelism", "timing", "banks",
+             "tensor_dtypes", "feature_maps", "engines", "activations"}   # timing: lsc.backends.dpu.arch
 _REQUIRED = ("schema_version", "name", "description", "parallelism", "banks", "tensor_dtypes",
              "feature_maps", "engines", "activations")
 _PAR_KEYS = ("pp", "icp", "ocp", "peak_ops_per_cycle")
@@ -174,6 +175,10 @@ def validate(data: object, where: str) -> dict:
         _fail(where, "activations.Relu6 needs min and max")
     if "LeakyRelu" in acts and "alpha" not in acts["LeakyRelu"]:
         _fail(where, "activations.LeakyRelu needs alpha")
+    try:
+        arch_from_data(data)                       # timing entries: value and source each
+    except LscInputError as exc:
+        _fail(where, str(exc).removeprefix("target file: "))
     return data
 
 

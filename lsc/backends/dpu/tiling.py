@@ -6,7 +6,8 @@ resolved by the memory plan.
 
 Tiling per layer (FMAP, WGT, BIAS = bank sizes):
 - conv / dwconv / deconv: output channels in chunks of ``oc_t`` whose weights fit WGT (for
-  depthwise the 32 KiB depthwise budget) and whose biases fit BIAS; inside a chunk, output
+  depthwise the 32 KiB depthwise budget) and whose biases fit BIAS, a multiple of OCP (ICP
+  for depthwise) where possible; inside a chunk, output
   row bands of ``rb`` rows where ``input rows(rb) · W · ic + rb · OW · oc_t <= FMAP``
   (input rows(rb) = (rb − 1)·stride + kernel). Bands are balanced (equal sizes but the last).
   Order: chunk outer (weights loaded once per chunk), band inner.
@@ -19,8 +20,21 @@ Tiling per layer (FMAP, WGT, BIAS = bank sizes):
 - act (standalone activation): runs of whole pixels; ``2 · pixels · C <= FMAP``.
 - concat: nothing where the inputs were placed into the output's channel slices
   (addressing); otherwise LOAD/SAVE copies in pixel runs.
-Each tile: LOAD input(s) to FMAP 0.., compute, SAVE the output tile; the output tile sits
-right after the input tile(s) in FMAP (16-byte aligned).
+Each tile: LOAD input(s) to its FMAP slot, compute, SAVE the output tile; the output tile
+sits right after the input tile(s) in the slot (16-byte aligned).
+
+Double buffering (``double_buffer``, the default; docs/isa.md "Engines and dependency
+tokens"): a layer whose smallest tile fits half of FMAP tiles against half the bank and its
+tiles alternate between the two halves (ping-pong), so the next tile's LOAD touches other
+bytes than the current tile's compute and SAVE; otherwise its tiles use the whole bank.
+Weights and biases likewise: a chunk whose weights fit half of WGT (depthwise: half of the
+depthwise budget) alternates halves, so the next chunk's or layer's weights load while the
+current ones are in use; a layer whose weights fit the whole bank but not half takes the
+whole bank in one chunk; larger layers run in chunks of half the bank. Program order is the
+same as without double buffering; the dependency tokens (``hazards.assign_tokens``, after
+the memory plan resolved the arena addresses) let the engines overlap where bytes allow.
+With ``double_buffer=False`` every tile uses the bank from offset 0 (the serial schedule:
+its tokens order each tile after the previous one).
 """
 
 from __future__ import annotations
@@ -61,13 +75,50 @@ def _a16(n: int) -> int:
 
 
 class Tiler:
-    def __init__(self, arch: Arch, tensors: dict[str, TensorInfo], views: dict[str, View], rounding: int):
+    def __init__(self, arch: Arch, tensors: dict[str, TensorInfo], views: dict[str, View], rounding: int,
+                 double_buffer: bool = True):
         self.arch = arch
         self.T = tensors
         self.V = views
         self.rnd = rounding
+        self.double_buffer = double_buffer
         self.instrs: list[isa.Instr] = []
         self.refs: list[Ref | None] = []
+        self._slot = {"FMAP": 0, "WGT": 0, "DW": 0, "BIAS": 0}
+
+    # ----------------------------------------------------------------- bank slots
+    def _cap(self, fits) -> int:
+        """FMAP bytes one tile of a layer may use: half the bank when double buffering and
+        ``fits(half)`` (the layer's smallest tile fits half), else the whole bank."""
+        half = self.arch.fmap_bank_bytes // 2
+        return half if self.double_buffer and fits(half) else self.arch.fmap_bank_bytes
+
+    def _base(self, bank: str, size: int, cap: int) -> int:
+        """Offset of the next tile in ``bank`` (``size`` bytes): the other half than the
+        previous tile's when ``cap`` is half of ``size``, else 0."""
+        if cap * 2 != size:
+            return 0
+        k = self._slot[bank]
+        self._slot[bank] ^= 1
+        return k * cap
+
+    def _param_slot(self, bank: str, size: int, nbytes: int) -> int:
+        """Bank offset of one chunk's weights or biases (ping-pong halves when they fit half)."""
+        half = size // 2 // 16 * 16
+        cap = half if self.double_buffer and nbytes <= half else size
+        return self._base(bank, 2 * half, cap) if cap == half else 0
+
+    def _chunk(self, total: int, per_oc: int, budget: int, align: int) -> int:
+        """Output channels per weight chunk: all of them when their weights fit ``budget``
+        (``_param_slot`` then puts them in a half when they fit one); else as many as fit half
+        the budget when double buffering (the chunks ping-pong), or the whole budget, rounded
+        down to a multiple of ``align`` (the engine's channel parallelism: no partial channel
+        tile but the last) where at least that many fit."""
+        if total * per_oc <= budget:
+            return total
+        cap = budget // 2 if self.double_buffer and budget // 2 >= per_oc else budget
+        n = cap // per_oc
+        return n - n % align if n >= align else n
 
     # ----------------------------------------------------------------- moves
     def _emit(self, ins: isa.Instr, ref: Ref | None = None) -> None:
@@ -118,6 +169,16 @@ class Tiler:
     def _dwconv(self, lid: int, L: Layer) -> None:
         self._convlike(lid, L, depthwise=True)
 
+    def _params(self, lid: int, L: Layer, c0: int, n: int, per_oc: int, depthwise: bool) -> tuple[int, int]:
+        """LOAD one chunk's weights and biases into their slots; → (wgt_addr, bias_addr)."""
+        A = self.arch
+        wsize = A.dw_wgt_bytes if depthwise else A.wgt_bank_bytes
+        waddr = self._param_slot("DW" if depthwise else "WGT", wsize, n * per_oc)
+        baddr = self._param_slot("BIAS", A.bias_bank_bytes, 4 * n)
+        self.load_param(lid, 1, f"{L.name}.w", c0 * per_oc, n * per_oc, waddr)
+        self.load_param(lid, 2, f"{L.name}.b", c0 * 4, n * 4, baddr)
+        return waddr, baddr
+
     def _convlike(self, lid: int, L: ConvLayer, depthwise: bool) -> None:
         A = self.arch
         x, y = self.T[L.inputs[0]], self.T[L.output]
@@ -125,7 +186,7 @@ class Tiler:
         pt, pb, pl, pr = L.pads
         per_oc = kh * kw * (1 if depthwise else x.c)
         wbudget = A.dw_wgt_bytes if depthwise else A.wgt_bank_bytes
-        oc_t = min(y.c, wbudget // per_oc, A.bias_bank_bytes // 4)
+        oc_t = min(self._chunk(y.c, per_oc, wbudget, A.icp if depthwise else A.ocp), A.bias_bank_bytes // 4)
         if oc_t < 1:
             raise LscInputError(f"layer {L.name!r}: weights of one output channel exceed the weight bank")
         chunks = [(c0, min(y.c, c0 + oc_t)) for c0 in range(0, y.c, oc_t)]
@@ -134,25 +195,26 @@ class Tiler:
             ic_t = n if depthwise else x.c
             in_c0 = c0 if depthwise else 0
 
-            def fits(r, n=n, ic_t=ic_t):
+            def fits(r, cap, n=n, ic_t=ic_t):
                 rows_in = min(x.h, (r - 1) * sh + kh)
-                return _a16(rows_in * x.w * ic_t) + r * y.w * n <= A.fmap_bank_bytes
-            bands = self._bands(y.h, fits)
+                return _a16(rows_in * x.w * ic_t) + r * y.w * n <= cap
+            cap = self._cap(lambda c: fits(1, c))
+            bands = self._bands(y.h, lambda r: fits(r, cap))
             if not bands:
                 raise LscInputError(f"layer {L.name!r}: one output row does not fit the feature-map bank")
-            self.load_param(lid, 1, f"{L.name}.w", c0 * per_oc, n * per_oc)
-            self.load_param(lid, 2, f"{L.name}.b", c0 * 4, n * 4)
+            waddr, baddr = self._params(lid, L, c0, n, per_oc, depthwise)
             for r0, r1 in bands:
                 y0, y1 = r0 * sh - pt, (r1 - 1) * sh - pt + kh
                 a, b = max(0, y0), min(x.h, y1)
                 ih = b - a
-                self.move_tensor("LOAD", lid, x.name, a * x.w, ih * x.w, in_c0, ic_t, 0)
-                out_addr = _a16(ih * x.w * ic_t)
+                base = self._base("FMAP", A.fmap_bank_bytes, cap)
+                self.move_tensor("LOAD", lid, x.name, a * x.w, ih * x.w, in_c0, ic_t, base)
+                out_addr = base + _a16(ih * x.w * ic_t)
                 oh = r1 - r0
                 self._emit(isa.make(
                     "DWCONV" if depthwise else "CONV", layer=lid, act=L.act, rnd=self._rnd(L),
-                    in_addr=0, kh=kh, kw=kw, out_addr=out_addr, stride_h=sh, stride_w=sw,
-                    pad_t=a - y0, pad_b=y1 - b, pad_l=pl, pad_r=pr, wgt_addr=0, bias_addr=0,
+                    in_addr=base, kh=kh, kw=kw, out_addr=out_addr, stride_h=sh, stride_w=sw,
+                    pad_t=a - y0, pad_b=y1 - b, pad_l=pl, pad_r=pr, wgt_addr=waddr, bias_addr=baddr,
                     shift_cut=L.shift_cut, shift_bias=L.shift_bias, in_h=ih, in_w=x.w,
                     in_c=ic_t, out_c=n, out_h=oh, out_w=y.w, act_pos=L.act_pos))
                 self.move_tensor("SAVE", lid, y.name, r0 * y.w, oh * y.w, c0, n, out_addr)
@@ -162,23 +224,27 @@ class Tiler:
         x, y = self.T[L.inputs[0]], self.T[L.output]
         kh, kw = L.kh, L.kw
         per_oc = kh * kw * x.c
-        oc_t = min(y.c, A.wgt_bank_bytes // per_oc, A.bias_bank_bytes // 4)
+        oc_t = min(self._chunk(y.c, per_oc, A.wgt_bank_bytes, A.ocp), A.bias_bank_bytes // 4)
         if oc_t < 1:
             raise LscInputError(f"layer {L.name!r}: weights of one output channel exceed the weight bank")
         for c0 in range(0, y.c, oc_t):
             n = min(y.c, c0 + oc_t) - c0
-            bands = self._bands(x.h, lambda r, n=n: _a16(r * x.w * x.c) + r * kh * y.w * n <= A.fmap_bank_bytes)
+
+            def fits(r, cap, n=n):
+                return _a16(r * x.w * x.c) + r * kh * y.w * n <= cap
+            cap = self._cap(lambda c: fits(1, c))
+            bands = self._bands(x.h, lambda r: fits(r, cap))
             if not bands:
                 raise LscInputError(f"layer {L.name!r}: one input row does not fit the feature-map bank")
-            self.load_param(lid, 1, f"{L.name}.w", c0 * per_oc, n * per_oc)
-            self.load_param(lid, 2, f"{L.name}.b", c0 * 4, n * 4)
+            waddr, baddr = self._params(lid, L, c0, n, per_oc, False)
             for r0, r1 in bands:
                 ih = r1 - r0
-                self.move_tensor("LOAD", lid, x.name, r0 * x.w, ih * x.w, 0, x.c, 0)
-                out_addr = _a16(ih * x.w * x.c)
+                base = self._base("FMAP", A.fmap_bank_bytes, cap)
+                self.move_tensor("LOAD", lid, x.name, r0 * x.w, ih * x.w, 0, x.c, base)
+                out_addr = base + _a16(ih * x.w * x.c)
                 self._emit(isa.make(
-                    "DECONV", layer=lid, act=L.act, rnd=self._rnd(L), in_addr=0, kh=kh, kw=kw,
-                    out_addr=out_addr, stride_h=kh, stride_w=kw, wgt_addr=0, bias_addr=0,
+                    "DECONV", layer=lid, act=L.act, rnd=self._rnd(L), in_addr=base, kh=kh, kw=kw,
+                    out_addr=out_addr, stride_h=kh, stride_w=kw, wgt_addr=waddr, bias_addr=baddr,
                     shift_cut=L.shift_cut, shift_bias=L.shift_bias, in_h=ih, in_w=x.w,
                     in_c=x.c, out_c=n, out_h=ih * kh, out_w=y.w, act_pos=L.act_pos))
                 self.move_tensor("SAVE", lid, y.name, r0 * kh * y.w, ih * kh * y.w, c0, n, out_addr)
@@ -188,27 +254,26 @@ class Tiler:
         x, y = self.T[L.inputs[0]], self.T[L.output]
         kh, kw, sh, sw = L.kh, L.kw, L.sh, L.sw
         pt, pb, pl, pr = L.pads
+
+        def fits(r, n, cap):
+            return _a16(min(x.h, (r - 1) * sh + kh) * x.w * n) + r * y.w * n <= cap
+        cap = self._cap(lambda c: fits(1, 1, c))
         c_t = x.c
-        while c_t >= 1:
-            rows_in = min(x.h, kh)
-            if _a16(rows_in * x.w * c_t) + y.w * c_t <= A.fmap_bank_bytes:
-                break
+        while c_t >= 1 and not fits(1, c_t, cap):
             c_t //= 2
         if c_t < 1:
             raise LscInputError(f"layer {L.name!r}: one pooling window row does not fit the feature-map bank")
         for c0 in range(0, x.c, c_t):
             n = min(x.c, c0 + c_t) - c0
-
-            def fits(r, n=n):
-                return _a16(min(x.h, (r - 1) * sh + kh) * x.w * n) + r * y.w * n <= A.fmap_bank_bytes
-            for r0, r1 in self._bands(y.h, fits):
+            for r0, r1 in self._bands(y.h, lambda r, n=n: fits(r, n, cap)):
                 y0, y1 = r0 * sh - pt, (r1 - 1) * sh - pt + kh
                 a, b = max(0, y0), min(x.h, y1)
                 ih = b - a
-                self.move_tensor("LOAD", lid, x.name, a * x.w, ih * x.w, c0, n, 0)
-                out_addr = _a16(ih * x.w * n)
+                base = self._base("FMAP", A.fmap_bank_bytes, cap)
+                self.move_tensor("LOAD", lid, x.name, a * x.w, ih * x.w, c0, n, base)
+                out_addr = base + _a16(ih * x.w * n)
                 self._emit(isa.make(
-                    "POOL", layer=lid, mode=L.mode, rnd=self._rnd(L), in_addr=0, stride_h=sh, stride_w=sw,
+                    "POOL", layer=lid, mode=L.mode, rnd=self._rnd(L), in_addr=base, stride_h=sh, stride_w=sw,
                     out_addr=out_addr, pad_t=a - y0, pad_b=y1 - b, pad_l=pl, pad_r=pr, kh=kh, kw=kw,
                     shift=L.shift, mult=L.mult, in_h=ih, in_w=x.w, c=n, out_h=r1 - r0, out_w=y.w))
                 self.move_tensor("SAVE", lid, y.name, r0 * y.w, (r1 - r0) * y.w, c0, n, out_addr)
@@ -232,17 +297,19 @@ class Tiler:
                 h, w = h * a, w * b
                 total += _a16(h * w * n)
             return total + r * L.fh * y.w * n
+        cap = self._cap(lambda c: tile(1, 1) <= c)
         c_t = x.c
-        while c_t >= 1 and tile(1, c_t) > A.fmap_bank_bytes:
+        while c_t >= 1 and tile(1, c_t) > cap:
             c_t //= 2
         if c_t < 1:
             raise LscInputError(f"layer {L.name!r}: one row does not fit the feature-map bank")
         for c0 in range(0, x.c, c_t):
             n = min(x.c, c0 + c_t) - c0
-            for r0, r1 in self._bands(x.h, lambda r, n=n: tile(r, n) <= A.fmap_bank_bytes):
+            for r0, r1 in self._bands(x.h, lambda r, n=n: tile(r, n) <= cap):
                 ih = r1 - r0
-                self.move_tensor("LOAD", lid, x.name, r0 * x.w, ih * x.w, c0, n, 0)
-                addr, h, w = 0, ih, x.w
+                base = self._base("FMAP", A.fmap_bank_bytes, cap)
+                self.move_tensor("LOAD", lid, x.name, r0 * x.w, ih * x.w, c0, n, base)
+                addr, h, w = base, ih, x.w
                 for a, b in passes:
                     out_addr = addr + _a16(h * w * n)
                     self._emit(isa.make("UPSAMPLE", layer=lid, in_addr=addr, out_addr=out_addr, fh=a,
@@ -261,18 +328,21 @@ class Tiler:
         zkey = f"{L.name}.w"
         if row > A.fmap_bank_bytes:
             raise LscInputError(f"layer {L.name!r}: one padded row does not fit the feature-map bank")
+        cap = self._cap(lambda cp: row <= cp)
         if t or b:
-            self.load_param(lid, 0, zkey, 0, row)
+            base = self._base("FMAP", A.fmap_bank_bytes, cap)
+            self.load_param(lid, 0, zkey, 0, row, base)
             for r in list(range(t)) + list(range(t + x.h, y.h)):
-                self.move_tensor("SAVE", lid, y.name, r * y.w, y.w, 0, c, 0)
-        for r0, r1 in self._bands(x.h, lambda r: r * row <= A.fmap_bank_bytes):
+                self.move_tensor("SAVE", lid, y.name, r * y.w, y.w, 0, c, base)
+        for r0, r1 in self._bands(x.h, lambda r: r * row <= cap):
             n = r1 - r0
+            base = self._base("FMAP", A.fmap_bank_bytes, cap)
             for z0, width in ((0, left), ((left + x.w) * c, right)):
                 if width:
-                    self._emit(isa.make("LOAD", layer=lid, bank=0, bank_addr=z0, count=n, length=width * c,
+                    self._emit(isa.make("LOAD", layer=lid, bank=0, bank_addr=base + z0, count=n, length=width * c,
                                         ddr_stride=width * c, bank_stride=row), Ref("P", zkey, 0))
-            self._load_rows(lid, x, r0, n, left * c, row)
-            self.move_tensor("SAVE", lid, y.name, (r0 + t) * y.w, n * y.w, 0, c, 0)
+            self._load_rows(lid, x, r0, n, base + left * c, row)
+            self.move_tensor("SAVE", lid, y.name, (r0 + t) * y.w, n * y.w, 0, c, base)
 
     def _load_rows(self, lid: int, x: TensorInfo, r0: int, n: int, bank_addr: int, bank_stride: int) -> None:
         """LOAD rows [r0, r0+n) of ``x`` to FMAP rows ``bank_stride`` bytes apart."""
@@ -286,12 +356,15 @@ class Tiler:
                             ddr_stride=length, bank_stride=bank_stride),
                    Ref("T", v.root, r0 * x.w * v.stride + v.chan_off))
 
-    def _pixel_runs(self, npix: int, per_pix: int, extra: int = 0) -> list[tuple[int, int]]:
-        run = (self.arch.fmap_bank_bytes - extra - 64) // per_pix
+    def _pixel_runs(self, npix: int, per_pix: int, extra: int = 0) -> tuple[int, list[tuple[int, int]]]:
+        """(FMAP cap, runs of whole pixels) such that a run's ``per_pix`` bytes per pixel plus
+        ``extra`` bytes (and 64 of alignment) fit the cap."""
+        cap = self._cap(lambda cp: per_pix + extra + 64 <= cp)
+        run = (cap - extra - 64) // per_pix
         run = min(run, (1 << 20) - 1)
         if run < 1:
             raise LscInputError("one pixel does not fit the feature-map bank")
-        return [(p0, min(npix, p0 + run)) for p0 in range(0, npix, run)]
+        return cap, [(p0, min(npix, p0 + run)) for p0 in range(0, npix, run)]
 
     def _elew(self, lid: int, L: ElewLayer) -> None:
         const = L.const
@@ -299,19 +372,21 @@ class Tiler:
         b = None if const else self.T[L.inputs[1]]
         c = y.c
         bc = L.bcast
-        for p0, p1 in self._pixel_runs(y.h * y.w, 3 * c, c if bc else 0):
+        cap, runs = self._pixel_runs(y.h * y.w, 3 * c, c if bc else 0)
+        for p0, p1 in runs:
             n = (p1 - p0) * c
-            a_addr, b_addr = 0, _a16(n)
+            a_addr = self._base("FMAP", self.arch.fmap_bank_bytes, cap)
+            b_addr = a_addr + _a16(n)
             self.move_tensor("LOAD", lid, a.name, p0, p1 - p0, 0, c, a_addr)
             if const:
                 self.load_param(lid, 0, f"{L.name}.w", 0, c, b_addr)
-                out_addr = _a16(b_addr + c)
+                out_addr = b_addr + _a16(c)
             elif bc:
                 self.move_tensor("LOAD", lid, b.name, 0, 1, 0, c, b_addr)
-                out_addr = _a16(b_addr + c)
+                out_addr = b_addr + _a16(c)
             else:
                 self.move_tensor("LOAD", lid, b.name, p0, p1 - p0, 0, c, b_addr)
-                out_addr = _a16(b_addr + n)
+                out_addr = b_addr + _a16(n)
             self._emit(isa.make("ELEW", layer=lid, kind=L.op, act=L.act, rnd=self._rnd(L), bcast=int(bc),
                                 a_addr=a_addr, b_addr=b_addr, out_addr=out_addr, n=n, shift_a=L.shift_a,
                                 shift_b=L.shift_b, shift_out=L.shift_out, c=c if bc else 0))
@@ -320,12 +395,14 @@ class Tiler:
     def _act(self, lid: int, L: ActLayer) -> None:
         """Standalone activation: pixel runs of all channels, in place of a LOAD/ACT/SAVE triple."""
         x, y = self.T[L.inputs[0]], self.T[L.output]
-        for p0, p1 in self._pixel_runs(y.h * y.w, 2 * y.c):
+        cap, runs = self._pixel_runs(y.h * y.w, 2 * y.c)
+        for p0, p1 in runs:
             n = (p1 - p0) * y.c
-            self.move_tensor("LOAD", lid, x.name, p0, p1 - p0, 0, x.c, 0)
-            out_addr = _a16(n)
-            self._emit(isa.make("ACT", layer=lid, act=L.act, rnd=self._rnd(L), in_addr=0, out_addr=out_addr, n=n,
-                                shift_in=L.shift_in, shift_cut=L.shift_cut, act_pos=L.act_pos))
+            base = self._base("FMAP", self.arch.fmap_bank_bytes, cap)
+            self.move_tensor("LOAD", lid, x.name, p0, p1 - p0, 0, x.c, base)
+            out_addr = base + _a16(n)
+            self._emit(isa.make("ACT", layer=lid, act=L.act, rnd=self._rnd(L), in_addr=base, out_addr=out_addr,
+                                n=n, shift_in=L.shift_in, shift_cut=L.shift_cut, act_pos=L.act_pos))
             self.move_tensor("SAVE", lid, y.name, p0, p1 - p0, 0, y.c, out_addr)
 
     def _concat(self, lid: int, L: ConcatLayer) -> None:
@@ -336,9 +413,11 @@ class Tiler:
             t = self.T[name]
             v = self.V[name]
             if not (v.root == vy.root and v.chan_off == vy.chan_off + off and v.stride == vy.stride):
-                for p0, p1 in self._pixel_runs(t.h * t.w, t.c):
-                    self.move_tensor("LOAD", lid, name, p0, p1 - p0, 0, t.c, 0)
-                    self.move_tensor("SAVE", lid, y.name, p0, p1 - p0, off, t.c, 0)
+                cap, runs = self._pixel_runs(t.h * t.w, t.c)
+                for p0, p1 in runs:
+                    base = self._base("FMAP", self.arch.fmap_bank_bytes, cap)
+                    self.move_tensor("LOAD", lid, name, p0, p1 - p0, 0, t.c, base)
+                    self.move_tensor("SAVE", lid, y.name, p0, p1 - p0, off, t.c, base)
             off += t.c
 
     def _slice(self, lid: int, L: Layer) -> None:

@@ -9,7 +9,7 @@ import onnx
 import pytest
 
 from dpu_models import all_ops_model, mid_fallback_model
-from lsc.backends.dpu import isa
+from lsc.backends.dpu import hazards, isa
 from lsc.backends.dpu.arch import Arch
 from lsc.backends.dpu.backend import XmodelCompiler, run_xmodel
 from lsc.backends.dpu.cycle_model import estimate, instr_cost
@@ -34,16 +34,23 @@ def out_dir(tmp_path_factory):
 
 
 def test_conv_cycles_follow_the_parallelism_formula():
+    """PP pixels of one output row x ICP x OCP per cycle: ceil(OW/PP)·OH·ceil(IC/ICP)·ceil(OC/OCP)·KH·KW
+    (docs/isa.md "Cycle model"; the schedule itself: test_dpu_schedule.py)."""
     arch = Arch()
-    conv = isa.make("CONV", kh=3, kw=3, in_h=10, in_w=20, in_c=20, out_c=40, out_h=10, out_w=20)
+    conv = isa.make("CONV", kh=3, kw=3, in_h=10, in_w=20, in_c=20, out_c=40, out_h=10, out_w=20,
+                    stride_h=1, stride_w=1, pad_t=1, pad_b=1, pad_l=1, pad_r=1)
     c, d, macs = instr_cost(conv, arch, 20.0)
-    assert c == (200 // 8) * 2 * 3 * 9 and d == 0 and macs == 200 * 9 * 20 * 40
-    load = isa.make("LOAD", count=4, length=100, ddr_stride=100, bank_stride=100)
-    assert instr_cost(load, arch, 20.0) == (0, 20, 0)
-    est = estimate([conv, load], {0: "conv"}, arch, clock_mhz=100.0, ddr_gbps=2.0)
+    assert c == 3 * 10 * 2 * 3 * 9 and d == 0 and macs == 200 * 9 * 20 * 40
+    load = isa.make("LOAD", count=4, length=100, ddr_stride=100, bank_stride=100, bank_addr=8000)
+    assert instr_cost(load, arch, 20.0) == (0, 23, 0)        # 400 contiguous bytes = 7 bursts of 64 B
+    prog = [conv, load, isa.make("END")]
+    hazards.assign_tokens(prog)
+    est = estimate(prog, {0: "conv"}, arch, clock_mhz=100.0, ddr_gbps=2.0)
     e = est.per_layer[0]
-    assert e["cycles"] == max(e["compute_cycles"], e["ddr_cycles"]) == c
-    assert est.total_ms == pytest.approx(c / 100e3)
+    ov = arch.instr_overhead_cycles
+    assert e["compute_cycles"] == c + ov and e["ddr_cycles"] == 448 // 20 + 1 + ov
+    assert e["cycles"] == est.total_cycles == e["compute_cycles"]   # disjoint bytes: the LOAD runs beside it
+    assert est.total_ms == pytest.approx(est.total_cycles / 100e3)
     assert 0 < e["utilization"] <= 1
 
 
