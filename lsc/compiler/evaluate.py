@@ -493,6 +493,7 @@ def evaluate(model_path: str | Path, out_dir: str | Path, test_count: int = 100,
     from lsc.compiler.importer import import_model
     from lsc.ir.graph import real_inputs
 
+    _require_matplotlib()
     t_start = time.perf_counter()
     if isinstance(test_count, bool) or not isinstance(test_count, int) or test_count < 1:
         raise LscInputError(f"--test-count must be a positive integer, got {test_count!r}")
@@ -627,14 +628,15 @@ def evaluate(model_path: str | Path, out_dir: str | Path, test_count: int = 100,
         panels.append((f"{LABELS['rc']} seed {seeds[0]} ({b0})", kept[f"{rows_plan['rc'][0].key}:{b0}"]))
     if "avis_bc" in rows_plan:
         panels.append((f"{LABELS['avis_bc']} ({b0})", kept[f"{rows_plan['avis_bc'][0].key}:{b0}"]))
-    plot_predictions(images[dark], panels, figure,
-                     f"test image {dark} (regime {regimes[dark]}, mean pixel "
-                     f"{images[dark].mean():.1f}), masks with score >= {VIS_CONF}")
     result["figure"] = str(figure)
     seconds["total"] = round(time.perf_counter() - t_start, 3)
     result["seconds"] = seconds
+    # the figures are written before anything is drawn: a failing plot loses no measurement
     (out_dir / "eval.json").write_text(json.dumps(result, indent=1, sort_keys=False) + "\n")
     (out_dir / "eval.md").write_text(format_table(result))
+    plot_predictions(images[dark], panels, figure,
+                     f"test image {dark} (regime {regimes[dark]}, mean pixel "
+                     f"{images[dark].mean():.1f}), masks with score >= {VIS_CONF}")
     log(f"eval: wrote {out_dir}/ (eval.json, eval.md, predictions_lowlight.png)")
     return result
 
@@ -747,6 +749,15 @@ def _size_table(result: dict) -> list[str]:
         lines.append("| ground-truth instances | " + " | ".join(
             str(v) for v in [m["num_gt"]] + [m["by_area"][r]["num_gt"] for r in ranges]) + " |")
     return lines
+
+
+def _require_matplotlib() -> None:
+    """LscInputError before any work when matplotlib (the ``eval`` extra) is missing."""
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        raise LscInputError("lsc eval draws predictions_lowlight.png with matplotlib, which is "
+                            "not installed: pip install 'lsc[eval]'") from None
 
 
 def plot_predictions(image: np.ndarray, panels, path: Path, title: str) -> None:

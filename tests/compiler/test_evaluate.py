@@ -143,6 +143,22 @@ def test_cli_bad_input_is_one_line_error(tmp_path, capsys):
     assert err.count("lsc: error:") == 2
 
 
+def test_missing_matplotlib_is_refused_before_any_work(tmp_path, capsys, monkeypatch):
+    """Without the `eval` extra, lsc eval stops at once (exit 2 naming the extra) instead of
+    measuring its whole table and dying on the figure (issue 17)."""
+    import sys
+
+    from lsc.cli import main
+
+    monkeypatch.setitem(sys.modules, "matplotlib", None)      # import matplotlib → ImportError
+    model = tmp_path / "m.onnx"
+    model.write_bytes(b"")                  # never read: the check comes first
+    assert main(["eval", str(model), "-o", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "matplotlib" in err and "lsc[eval]" in err and "Traceback" not in err
+    assert not (tmp_path / "o").exists()
+
+
 def test_lowlight_frame_prefers_low_light_regimes():
     imgs = [np.full((4, 4, 3), v, np.uint8) for v in (10, 50, 30, 5)]
     assert ev.lowlight_index(imgs, ["nominal", "dark", "low_sun", "bright"]) == 2
