@@ -228,18 +228,19 @@ def task_value(name: str, rows: list[dict]) -> float:
 
 
 def bootstrap(name: str, rows: list[dict], base: list[dict] | None = None) -> tuple[float, float]:
-    """95 % interval of task_value (or of its difference from ``base``, same resamples)."""
-    rng = np.random.default_rng(0)
-    n = len(rows)
+    """95 % interval of task_value (or of its difference from ``base``, same resamples): the
+    resample matrix and the percentile interval of ``lsc eval`` (seed 0)."""
+    from lsc.compiler.evaluate import _interval, bootstrap_weights
+
     vals = []
-    for _ in range(BOOT):
-        idx = rng.integers(0, n, n)
+    for w in bootstrap_weights(len(rows), BOOT):
+        idx = np.repeat(np.arange(len(rows)), w)
         v = task_value(name, [rows[i] for i in idx])
         if base is not None:
             v -= task_value(name, [base[i] for i in idx])
         vals.append(v)
-    lo, hi = np.percentile(vals, [2.5, 97.5])
-    return float(lo), float(hi)
+    lo, hi = _interval(np.array(vals))
+    return lo, hi
 
 
 # ----------------------------------------------------------------------------- variants
