@@ -207,7 +207,7 @@ def _select(model, plan, source: CalibSource, cfg: QuantConfig, say):
         for i, feed in source.iter_feeds():
             keys[i] = content_key(feed)
             sc = avis.score(run, layers, feed)
-            _check_finite(sc, layers, source.ids[i])
+            _check_finite(sc.terms, layers, source.ids[i])
             rows[i] = {"score": sc.score, "excess": sc.excess,
                        "input_variance": avis.input_variance(feed)}
             terms[i] = sc.terms
@@ -237,12 +237,12 @@ def _select(model, plan, source: CalibSource, cfg: QuantConfig, say):
     return picked, keys, rows, shortfall if cfg.method != "random" else None
 
 
-def _check_finite(sc, layers: list[str], input_id: str) -> None:
+def _check_finite(terms: np.ndarray, layers: list[str], input_id: str) -> None:
     """LscInputError when the float model's activations overflow on a calibration input (a
-    score, i.e. a spatial variance, that is not finite): no int8 scale can represent them."""
-    if np.isfinite(sc.score) and np.isfinite(sc.excess):
+    layer's spatial variance that is not finite): no int8 scale can represent them."""
+    bad = [t for t, v in zip(layers, terms) if not np.isfinite(v)]
+    if not bad:
         return
-    bad = [t for t, v in zip(layers, sc.terms) if not np.isfinite(v)]
     where = f"at {bad[0]!r}" + (f" and {len(bad) - 1} more layer(s)" if len(bad) > 1 else "")
     raise LscInputError(f"calibration: the float model's activations overflow on input "
                         f"{input_id} ({where}: spatial variance not finite in float32); the "
@@ -323,7 +323,9 @@ def _statistics(model, plan, source, picked, cfg):
                 del x
             del outs                     # before the next segment allocates its taps
         if layers:
-            scores[i] = float(np.array([terms[t] for t in layers]).mean())
+            row = np.array([terms[t] for t in layers])
+            _check_finite(row, layers, source.ids[i])
+            scores[i] = float(row.mean())
         del feed
     return hists, {t: m.mean() for t, m in means.items()}, scores
 

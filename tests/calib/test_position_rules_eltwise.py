@@ -86,8 +86,9 @@ def test_without_the_mul_rule_the_positions_break_the_eltwise_range():
     assert qdq.violations(plan, m, ruled, rules) == []
 
 
-def test_overflowing_activations_are_a_one_line_input_error(tmp_path, capsys):
-    rc, out, cap = _compile(tmp_path, _mul_model(scale=1e19), capsys, method="kcenter")
+@pytest.mark.parametrize("method", ["kcenter", "random"])   # selection scores; statistics pass
+def test_overflowing_activations_are_a_one_line_input_error(tmp_path, capsys, method):
+    rc, out, cap = _compile(tmp_path, _mul_model(scale=1e19), capsys, method=method)
     assert rc == 2
     assert "activations overflow" in cap.err and "Traceback" not in cap.err
     assert not out.exists()
