@@ -24,6 +24,10 @@ Peers (benchmark only; installed in a separate venv, benchmarks/peers/README.md,
 - ``quark``: AMD Quark ONNX, ``XINT8_QCONFIG`` (int8 symmetric, power-of-two scales, MinMSE,
   per tensor) + ``CLEConfig()``; ``nncf``: ``nncf.quantize`` defaults (symmetric int8,
   per-channel weights, float scales, fast bias correction).
+- ``quark-adaround`` / ``quark-adaquant``: Quark's fast finetune, the ``XINT8_ADAROUND_QCONFIG``
+  / ``XINT8_ADAQUANT_QCONFIG`` presets + ``CLEConfig()`` (still power-of-two per tensor);
+  ``--peer-ff-iters`` lowers the presets' 1000 / 3000 iterations per layer. Each peer row's
+  label says whether the written model's scheme is DPU-legal (``quantize_peer.dpu_legal``).
 - Both start from the FP32 **source** model as lsc imports it (opset upgraded, shapes pinned,
   no pass run; saved as ``fp32_source.onnx``), not from lsc's ``optimized.onnx``: a user hands
   a peer the exported model, and lsc's legalization passes (BN folding, activation
@@ -83,8 +87,11 @@ PEERS = {  # name -> (tool, keep lsc's CPU tail in float, label)
     "nncf": ("nncf", True, "NNCF default PTQ"),
     "quark-whole": ("quark", False, "Quark XINT8 + CLE, whole graph"),
     "nncf-whole": ("nncf", False, "NNCF default PTQ, whole graph"),
+    "quark-adaround": ("quark-adaround", True, "Quark XINT8 + AdaRound + CLE"),
+    "quark-adaquant": ("quark-adaquant", True, "Quark XINT8 + AdaQuant + CLE"),
 }
-PEER_BC_CLE = {"quark": ("off", "on"), "nncf": ("fast", "off")}
+PEER_BC_CLE = {"quark": ("off", "on"), "nncf": ("fast", "off"), "quark-adaround": ("off", "on"),
+               "quark-adaquant": ("off", "on")}
 PEER_SETS = ("avis", "random")
 STANDARD_DOMAINS = {"", "ai.onnx", "com.microsoft"}  # what stock ONNX Runtime runs
 MAKE_PEER_VENV = "see benchmarks/peers/README.md (python3.11 -m venv benchmarks/_work/peers-venv; " \
@@ -229,7 +236,7 @@ def calib_npz(model_proto: onnx.ModelProto, pool: int, seed: int, keys: list[str
 
 def run_peer(name: str, set_name: str, set_row: dict, peer_python: Path, fp32: Path,
              fp32_sha: str, model_proto, pool: int, work: Path, logs: Path,
-             ev: Evaluator) -> dict:
+             ev: Evaluator, ff_iters: int | None = None) -> dict:
     """One peer quantization in the peer venv (child process), scored like the lsc rows.
     The child's output goes to ``logs/peer-<name>-<set>.log``."""
     tool, tail_float, label = PEERS[name]
@@ -248,6 +255,9 @@ def run_peer(name: str, set_name: str, set_row: dict, peer_python: Path, fp32: P
     cmd = [str(peer_python), str(PEER_CHILD), "--peer", tool, "--model", str(fp32),
            "--calib", str(calib), "--out", str(d / "quantized.onnx"),
            "--json-out", str(d / "peer.json")]
+    if ff_iters is not None and tool in ("quark-adaround", "quark-adaquant"):
+        cmd += ["--ff-iters", str(ff_iters)]
+        row["ff_iters"] = ff_iters
     if tail_float:
         names = {n.name for n in onnx.load(str(fp32), load_external_data=False).graph.node}
         tail = [t for t in set_row["tail_nodes"] if t in names]
@@ -269,7 +279,8 @@ def run_peer(name: str, set_name: str, set_row: dict, peer_python: Path, fp32: P
                 "detail": " | ".join(tail_log)}
     info = json.loads((d / "peer.json").read_text())
     row.update(version=info["version"], config=info["config"], ops=info["ops"],
-               domains=info["domains"])
+               domains=info["domains"], dpu_legal=info.get("dpu_legal"),
+               dpu_legal_reason=info.get("dpu_legal_reason"))
     row["seconds"]["calib"] = info["seconds"]
     custom = sorted(set(info["domains"]) - STANDARD_DOMAINS)
     if custom:
@@ -320,7 +331,7 @@ def summarize(configs: list[dict]) -> list[dict]:
              "equalization": c["equalization"], "size": c["size"], "n": 1, "seeds": [c["seed"]],
              "status": c["status"], "reason": c.get("reason"), "detail": c.get("detail"),
              "calib_set": c["calib_set"],
-             "excluded": None}
+             "excluded": None, "dpu_legal": c.get("dpu_legal")}
         if c["status"] == "ok":
             for k in METRICS:
                 r[k], r[k + "_std"] = _metric(c, k), None
@@ -353,7 +364,8 @@ def format_table(result: dict) -> str:
         lines.append(f"| {f['label']} | – | – | – | – | 1 | {_f(f['map50_95'])} | "
                      f"{_f(f['map50'])} | {_f(f['mean_iou'])} | – | – | – |")
     for r in result["rows"]:
-        head = (f"| {r['method']} | {r['calib_set']} | {r['bias_correction']} | "
+        legal = {True: " (DPU-legal scheme)", False: " (not DPU-legal)"}.get(r.get("dpu_legal"), "")
+        head = (f"| {r['method']}{legal} | {r['calib_set']} | {r['bias_correction']} | "
                 f"{r['equalization']} | {r['size']} | {r['n']} |")
         if r["status"] != "ok":
             lines.append(head + f" {r['status']}: {r['reason']} | | | | | |")
@@ -411,6 +423,9 @@ def parse_args(argv=None):
                          "random (first random seed)")
     ap.add_argument("--peer-fp32", choices=("source", "optimized"), default="source")
     ap.add_argument("--peer-python", type=Path, default=DEFAULT_PEER_PYTHON)
+    ap.add_argument("--peer-ff-iters", type=int, default=None,
+                    help="quark-adaround / quark-adaquant: fast finetune iterations per layer "
+                         "(default: the presets' 1000 / 3000)")
     ap.add_argument("--keep-artifacts", action="store_true",
                     help="keep every compile / peer folder under OUT/work")
     ap.add_argument("--quick", action="store_true",
@@ -496,7 +511,7 @@ def main(argv=None) -> int:
         for p in a.peers:
             for s, info in sets.items():
                 r = run_peer(p, s, info["row"], a.peer_python, peer_fp32, peer_sha,
-                             imported.model, a.pool, work, a.out / "logs", ev)
+                             imported.model, a.pool, work, a.out / "logs", ev, a.peer_ff_iters)
                 configs.append(r)
                 msg = (f"mAP50-95 {r['metrics']['map50_95']:.4f}, rel-L2 "
                        f"{r['metrics']['rel_l2']['own']:.4f}, calib {r['seconds']['calib']:.1f} s"

@@ -219,7 +219,7 @@ def compile(model: str | Path, out_dir: str | Path | None = None, *, log: Log | 
     ``input_shapes`` ({name: shape} or ``["images=1x3x640x640"]``), ``calib`` (folder or
     .npy/.npz), ``calib_method``, ``calib_pool``, ``calib_size``, ``seed``,
     ``bias_correction``, ``equalization``, ``preprocess``, ``passes`` (list or comma
-    string), ``skip_passes``, ``legalize``, ``silu_compensation``, ``dump_after``,
+    string), ``skip_passes``, ``legalize``, ``silu_compensation``, ``silu_reconstruct``, ``dump_after``,
     ``sensitivity``, ``reconstruct``, ``reconstruct_iters``, ``refine_positions``.
     ``log`` receives the stage lines (default: silent). The directory appears only when
     every stage succeeded."""
@@ -483,10 +483,12 @@ def inject(out_dir: str | Path, *, db: str | Path | None = None, resume: bool = 
            mask_tol: float = 0.1, conf: float = 0.25, due_cycles: float = 2.0,
            mitigations: str | None = None, workers: int = 1, executor: str = "local",
            address: str | None = None, log: Log | None = None,
-           progress: Progress | bool = False) -> Campaign:
+           progress: Progress | bool = False, tmr_ranking: str | None = None) -> Campaign:
     """``lsc inject run``: a fault-injection campaign on OUT_DIR's binary (docs/faults.md),
     recorded in ``db`` (default OUT_DIR/inject.db; ``resume`` continues it). The fault list
-    is a function of (binary, frames, seed, strata), whatever ``workers`` or ``executor``."""
+    is a function of (binary, frames, seed, strata), whatever ``workers`` or ``executor``.
+    ``tmr_ranking``: the ``tmr`` mitigation's layer ranking, a campaign database of the same
+    binary or ``"criticality"`` (default: OUT_DIR/inject.db; docs/mitigations.md)."""
     from lsc.inject import campaign, report
     from lsc.inject.faults import parse_fault_model, parse_strata
     from lsc.inject.outcome import Thresholds
@@ -508,6 +510,8 @@ def inject(out_dir: str | Path, *, db: str | Path | None = None, resume: bool = 
         n=n, margin=campaign.DEFAULT_MARGIN if margin is None else margin,
         confidence=confidence, thresholds=Thresholds(box_iou, mask_tol, conf, due_cycles),
         snapshots=snapshots, mitigations=mit)
+    if tmr_ranking is not None:
+        config = campaign.resolve_tmr_ranking(Path(out_dir), config.checked(), tmr_ranking)
     db_path = Path(db) if db is not None else Path(out_dir) / "inject.db"
     plan = campaign.prepare(Path(out_dir), db_path, config, resume)
     (log or _quiet)(f"lsc: {len(plan.todo)} of {len(plan.faults)} faults to run in "

@@ -4,16 +4,20 @@
 (see benchmarks/peers/README.md) so that lsc's environment never depends on the peers. It
 imports neither lsc nor anything of the project.
 
-    python quantize_peer.py --peer quark|nncf --model FP32.onnx --calib CALIB.npz --out Q.onnx
+    python quantize_peer.py --peer quark|quark-adaround|quark-adaquant|nncf|ort \\
+        --model FP32.onnx --calib CALIB.npz --out Q.onnx [--ff-iters N]
 
 ``CALIB.npz`` holds one array per model input, keyed by the input name, samples along axis 0
 (shape (K, C, H, W) for a 1xCxHxW input); sample i is fed as ``array[i:i+1]``, in file order.
 Every sample is used (K = the first axis). Prints one JSON line on stdout (and writes it to
 ``--json-out``):
-``{peer, version, config, seconds, calib_count, ops, domains}`` where ``seconds`` is the wall
+``{peer, version, config, seconds, calib_count, ops, domains, dpu_legal, dpu_legal_reason}``
+where ``seconds`` is the wall
 time of the quantization call alone (calibration, statistics, algorithms, QDQ insertion;
-imports and saving excluded) and ``ops`` / ``domains`` count the node types of the written
-model, so the caller can check that it needs no custom operator.
+imports and saving excluded), ``ops`` / ``domains`` count the node types of the written
+model, so the caller can check that it needs no custom operator, and ``dpu_legal`` says
+whether its quantization scheme is the DPU's (``dpu_legal``: power-of-two scalar scales, zero
+point 0, int8; int32 for a constant bias), with the first reason where not.
 
 Peers (their own documented entry points, defaults unless stated):
 
@@ -23,6 +27,14 @@ Peers (their own documented entry points, defaults unless stated):
   legacy ``XINT8`` preset and absent from the QConfig preset). The preset emits the standard
   ``QuantizeLinear`` / ``DequantizeLinear`` (``QuantFormat.QDQ``, because activations and
   weights are Int8); no Vitis custom op.
+- ``quark-adaround`` / ``quark-adaquant``: the same with Quark's fast finetune, from the
+  ``XINT8_ADAROUND_QCONFIG`` / ``XINT8_ADAQUANT_QCONFIG`` presets (``AdaRoundConfig(
+  learning_rate=0.1, num_iterations=1000)`` / ``AdaQuantConfig(learning_rate=1e-5,
+  num_iterations=3000)``: layer by layer on quantized inputs, still XInt8 power-of-two per
+  tensor) + ``CLEConfig()``; ``--ff-iters`` lowers the iterations for 2-core runs (recorded in
+  ``config``).
+- ``ort``: ONNX Runtime's ``quantize_static`` defaults (QDQ, per tensor, MinMax, QInt8 with
+  float scales and asymmetric activations; not DPU-legal); runs in either venv.
 - ``nncf``: ``nncf.quantize(model, nncf.Dataset(samples), subset_size=K)``: defaults
   otherwise (preset PERFORMANCE = symmetric int8 weights and activations, per-channel
   weights, float scales, fast bias correction on), standard QDQ.
@@ -32,7 +44,9 @@ from __future__ import annotations
 
 import argparse
 import collections
+import functools
 import json
+import math
 import random
 import sys
 import time
@@ -74,25 +88,68 @@ class _Reader:
         return len(self.samples)
 
 
-def quantize_quark(model_path: Path, out: Path, samples, exclude: list[str]) -> tuple[str, dict]:
+QUARK_PRESETS = {  # peer name -> the amd-quark 0.13 QConfig preset it starts from
+    "quark": "XINT8_QCONFIG",
+    "quark-adaround": "XINT8_ADAROUND_QCONFIG",
+    "quark-adaquant": "XINT8_ADAQUANT_QCONFIG",
+}
+
+
+def _quark(preset: str, model_path: Path, out: Path, samples, exclude: list[str],
+           ff_iters: int | None) -> tuple[str, dict]:
+    """Quark's ONNX ``ModelQuantizer`` with ``preset`` + ``CLEConfig()``. Quark runs CLE on the
+    float model before quantizing and the fast finetune on the quantized model after it (its
+    log says so), whatever their order in ``algo_config``; ``ff_iters`` overrides the fast
+    finetune's ``NumIterations`` (AdaRound 1000 and AdaQuant 3000 per layer in the presets)."""
     import copy
 
     import quark
-    from quark.onnx import XINT8_QCONFIG, CalibrationDataReader, CLEConfig, ModelQuantizer
+    import quark.onnx as qo
+    from quark.onnx import CalibrationDataReader, CLEConfig, ModelQuantizer
 
     class Reader(_Reader, CalibrationDataReader):
         pass
 
-    cfg = copy.deepcopy(XINT8_QCONFIG)
-    cfg.algo_config = list(cfg.algo_config) + [CLEConfig()]
+    cfg = copy.deepcopy(getattr(qo, preset))
+    algos = [copy.deepcopy(a) for a in cfg.algo_config]
+    for a in algos:
+        if ff_iters is not None and hasattr(a, "num_iterations"):
+            a.num_iterations = ff_iters
+    cfg.algo_config = algos + [CLEConfig()]
     cfg.exclude = list(cfg.exclude) + list(exclude)
     ModelQuantizer(cfg).quantize_model(str(model_path), str(out), Reader(samples))
     version = getattr(quark, "__version__", None) or _dist_version("amd-quark")
-    return version, {"preset": "XINT8_QCONFIG", "algo_config": ["CLEConfig()"],
-                     "exclude": len(exclude), "extra_options": cfg.extra_options}
+    algo_text = [f"{type(a).__name__}({_algo_args(a)})" for a in cfg.algo_config]
+    return version, {"preset": preset, "algo_config": algo_text, "exclude": len(exclude),
+                     "extra_options": cfg.extra_options}
 
 
-def quantize_nncf(model_path: Path, out: Path, samples, exclude: list[str]) -> tuple[str, dict]:
+def _algo_args(a) -> str:
+    keys = ("num_iterations", "learning_rate", "batch_size", "num_batches", "early_stop",
+            "selective_update", "update_bias", "fixed_seed")
+    return ", ".join(f"{k}={getattr(a, k)!r}" for k in keys if hasattr(a, k))
+
+
+def quantize_ort(model_path: Path, out: Path, samples, exclude: list[str],
+                 ff_iters: int | None) -> tuple[str, dict]:
+    """ONNX Runtime's ``quantize_static`` with its defaults (QDQ, per-tensor, MinMax,
+    activations and weights QInt8, float scales, asymmetric activations)."""
+    import onnxruntime
+    from onnxruntime.quantization import CalibrationDataReader, QuantFormat, quantize_static
+
+    class Reader(_Reader, CalibrationDataReader):
+        pass
+
+    quantize_static(str(model_path), str(out), Reader(samples), quant_format=QuantFormat.QDQ,
+                    per_channel=False, nodes_to_exclude=list(exclude))
+    return onnxruntime.__version__, {
+        "call": "quantize_static(model, out, reader, quant_format=QDQ, per_channel=False, "
+                "nodes_to_exclude=exclude)", "calibrate_method": "MinMax",
+        "activation_type": "QInt8", "weight_type": "QInt8", "exclude": len(exclude)}
+
+
+def quantize_nncf(model_path: Path, out: Path, samples, exclude: list[str],
+                  ff_iters: int | None) -> tuple[str, dict]:
     import nncf
 
     model = onnx.load(str(model_path))
@@ -105,13 +162,53 @@ def quantize_nncf(model_path: Path, out: Path, samples, exclude: list[str]) -> t
                               "exclude": len(exclude)}
 
 
+def _scalar(model, name: str):
+    from onnx import numpy_helper as nh
+
+    for t in model.graph.initializer:
+        if t.name == name:
+            return nh.to_array(t)
+    for n in model.graph.node:
+        if n.op_type == "Constant" and n.output[0] == name:
+            return nh.to_array(n.attribute[0].t)
+    return None
+
+
+def dpu_legal(model) -> tuple[bool, str]:
+    """Every Q/DQ scale a scalar power of two with a zero point of 0, int8 (int32 for the
+    DequantizeLinear of a constant int32 bias) → (True, ""); else the first reason."""
+    q = [n for n in model.graph.node if n.op_type in ("QuantizeLinear", "DequantizeLinear")]
+    if not q:
+        return False, "no QDQ (float)"
+    for n in q:
+        s = _scalar(model, n.input[1])
+        if s is None:
+            return False, f"{n.name}: scale not a constant"
+        if s.size != 1:
+            return False, "per-channel scales"
+        v = float(s.ravel()[0])
+        if not (v > 0 and math.log2(v) == round(math.log2(v))):
+            return False, "float scales"
+        x = _scalar(model, n.input[0]) if n.op_type == "DequantizeLinear" else None
+        bias = x is not None and x.dtype == np.int32
+        z = _scalar(model, n.input[2]) if len(n.input) > 2 and n.input[2] else None
+        if z is None and not bias:
+            return False, "uint8 (no zero point)"
+        if z is not None and np.any(z != 0):
+            return False, "asymmetric (zero point != 0)"
+        if z is not None and z.dtype != (np.int32 if bias else np.int8):
+            return False, f"{z.dtype} zero point"
+    return True, ""
+
+
 def _dist_version(name: str) -> str:
     from importlib.metadata import version
 
     return version(name)
 
 
-PEERS = {"quark": quantize_quark, "nncf": quantize_nncf}
+PEERS = {**{name: functools.partial(_quark, preset) for name, preset in QUARK_PRESETS.items()},
+         "nncf": quantize_nncf, "ort": quantize_ort}
 
 
 def main(argv=None) -> int:
@@ -124,6 +221,9 @@ def main(argv=None) -> int:
                     help="JSON list of node names to leave in float (the CPU tail)")
     ap.add_argument("--json-out", type=Path, default=None, help="also write the JSON here")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--ff-iters", type=int, default=None,
+                    help="quark-adaround / quark-adaquant: NumIterations per layer "
+                         "(default: the preset's)")
     a = ap.parse_args(argv)
     random.seed(a.seed)
     np.random.seed(a.seed)
@@ -138,15 +238,17 @@ def main(argv=None) -> int:
     exclude = json.loads(a.exclude.read_text()) if a.exclude else []
     a.out.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    version, config = PEERS[a.peer](a.model, a.out, samples, exclude)
+    version, config = PEERS[a.peer](a.model, a.out, samples, exclude, a.ff_iters)
     seconds = time.perf_counter() - t0
     q = onnx.load(str(a.out))
     ops = collections.Counter(n.op_type for n in q.graph.node)
     domains = collections.Counter(n.domain or "ai.onnx" for n in q.graph.node)
+    legal, why = dpu_legal(q)
     text = json.dumps({"peer": a.peer, "version": version, "config": config,
                        "seconds": round(seconds, 3), "calib_count": len(samples),
                        "ops": dict(sorted(ops.items())),
-                       "domains": dict(sorted(domains.items()))}, default=str)
+                       "domains": dict(sorted(domains.items())),
+                       "dpu_legal": legal, "dpu_legal_reason": why}, default=str)
     print(text)
     if a.json_out:
         a.json_out.write_text(text + "\n")

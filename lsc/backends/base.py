@@ -394,12 +394,39 @@ class Detected(LscInputError):
         self.reason = reason
 
 
+@dataclass(frozen=True)
+class HostStage:
+    """One step of the host side of a frame, in frame order: ``phase`` "before" (the host work
+    before the accelerator's first instruction) or "after" (after its last END)."""
+
+    name: str
+    phase: str
+
+
+@dataclass(frozen=True)
+class HostValue:
+    """A tensor the host runtime holds in a frame: a graph input (``written`` −1: handed in by
+    the caller before the frame) or a value made after the accelerator (``written``: the
+    index of the host stage that makes it); ``reads``: the host stages that read it;
+    ``output``: a graph output (read after the last stage by the caller)."""
+
+    name: str
+    written: int
+    reads: tuple[int, ...]
+    output: bool
+
+
 class FaultTarget(ABC):
     """A compiled artifact's machine for fault injection (``Backend.fault_target``).
 
     ``storages``: storage name → bytes; ``layers`` in execution order; ``n_steps``
     instructions; ``inputs`` as ``Runner.inputs``; ``live``: the byte × step ranges whose
-    upsets can matter (everything else is masked by construction); ``output_names``."""
+    upsets can matter (everything else is masked by construction); ``output_names``;
+    ``path``: the artifact file (None when not loaded from one).
+
+    Host side (``host_stages``, ``host_values``, ``enter``, ``host_tail``; empty / None when
+    the target has none): the host values of a frame and the stages that write and read
+    them, so a campaign can flip bits in host memory too (lsc.inject.host)."""
 
     storages: dict[str, int]
     layers: tuple[FaultLayer, ...]
@@ -407,6 +434,27 @@ class FaultTarget(ABC):
     inputs: list[TensorSpec]
     live: tuple[LiveRange, ...] = ()
     output_names: tuple[str, ...] = ()
+    path: Path | None = None
+    host_stages: tuple[HostStage, ...] = ()
+    host_values: tuple[HostValue, ...] = ()
+
+    def accelerator_span(self) -> tuple[int, int] | None:
+        """(first step of the first accelerator subgraph, step of the last one's END), None
+        without a host side."""
+        return None
+
+    def enter(self, feeds: Mapping[str, np.ndarray], golden: object) -> object | None:
+        """The machine state at the accelerator's first step for ``feeds`` (the host's
+        "before" stages run on them), with the graph inputs' host copies taken from
+        ``golden`` (the fault-free state there) when nothing reads them later; None when it
+        equals ``golden`` on every byte and host value."""
+        raise LscInputError("this target has no host side")
+
+    def host_tail(self, state: object, edit: Callable[[int, dict], None]) -> dict[str, np.ndarray]:
+        """From ``state`` (taken at the last accelerator END step) run the "after" host stages,
+        calling ``edit(stage, values)`` on the live host values before each of them and
+        ``edit(len(host_stages), values)`` after the last; returns every graph output."""
+        raise LscInputError("this target has no host side")
 
     @abstractmethod
     def execute(self, feeds: Mapping[str, np.ndarray] | None = None, *, start: object | None = None,
@@ -434,6 +482,18 @@ class FaultTarget(ABC):
     def cycles(self, faults=()) -> int | None:
         """Device cycles of one frame with ``faults`` applied to the program (a corrupted
         instruction may run longer); None: this target has no timing model."""
+        return None
+
+    def trace(self, feeds: Mapping[str, np.ndarray]) -> object | None:
+        """A golden run of ``feeds`` recorded for ``run_traced`` (None: this target has no
+        dataflow-aware resumption)."""
+        return None
+
+    def run_traced(self, trace: object, faults=()) -> FaultRun | None:
+        """``execute(feeds, faults=faults)`` of the frame ``trace`` recorded, executing only
+        what the corrupted data reaches (the rest reuses the golden run); stops as converged
+        (``FaultRun.converged``) once nothing that can still matter differs. The same outputs
+        as ``execute``; None: these faults need ``execute`` (the target cannot track them)."""
         return None
 
 

@@ -61,6 +61,11 @@ from lsc.ir.progress import OFF, Progress
 log = logging.getLogger("lsc.calib")
 
 QDQ_MAX_OPSET = 20      # see the module doc: ORT's optimizer mis-types opset-21 QDQ graphs
+#: INT8 vs FP32 mean output rel-L2 above which the compile warns that the INT8 model does not
+#: keep the FP32 model's behaviour (an lsc choice: the checked-in models ship at <= 0.1; a
+#: released PP-OCRv4 detector calibrated on real photographs measured 1.13, its text map
+#: lost; docs/calibration.md, "Real networks and peers")
+INT8_ERROR_WARNING = 0.5
 
 
 @dataclass
@@ -504,11 +509,7 @@ def quantize(model: onnx.ModelProto, dpu_nodes: set[str], source: CalibSource,
         **({"position_refinement": result["position_refinement"]}
            if result["position_refinement"] else {}),
         "equalization": eq_stats,
-        "output_error": {"metric": "mean relative L2 over model outputs, INT8 vs FP32",
-                         "int8_vs_fp32": result["error"],
-                         "before_bias_correction": result["error_before_bc"],
-                         "measured_on": "finalized" if cfg.finalize is not None else "qdq",
-                         "eval_ids": [source.ids[i] for i in eval_idx]},
+        "output_error": _output_error(result, cfg, [source.ids[i] for i in eval_idx], say),
         "dpu_nodes": len(plan.dpu_nodes), "quantized_tensors": len(plan.observed),
         "convs": len(plan.convs),
     }
@@ -528,6 +529,22 @@ def quantize(model: onnx.ModelProto, dpu_nodes: set[str], source: CalibSource,
     quantization.update(extra)
     qmodel, quantization["opset"] = _write_opset(qmodel, say)
     return QuantResult(qmodel, {"calibration": calibration, "quantization": quantization})
+
+
+def _output_error(result: dict, cfg: QuantConfig, eval_ids: list[str], say) -> dict:
+    """report.json's ``quantization.output_error``; a ``warning`` (also said) when the INT8
+    outputs are further than ``INT8_ERROR_WARNING`` from FP32."""
+    err = result["error"]
+    out = {"metric": "mean relative L2 over model outputs, INT8 vs FP32", "int8_vs_fp32": err,
+           "before_bias_correction": result["error_before_bc"],
+           "measured_on": "finalized" if cfg.finalize is not None else "qdq", "eval_ids": eval_ids}
+    if err is not None and not err <= INT8_ERROR_WARNING:
+        out["warning"] = (f"INT8 vs FP32 mean output rel-L2 {err:.3g} > {INT8_ERROR_WARNING} on "
+                          f"{len(eval_ids)} held-out calibration images: the INT8 model does not "
+                          f"keep the FP32 model's outputs (try --reconstruct; `lsc compile "
+                          f"--sensitivity` ranks the layers)")
+        say(f"quantization: warning: {out['warning']}")
+    return out
 
 
 def _write_opset(qmodel: onnx.ModelProto, say) -> tuple[onnx.ModelProto, dict]:

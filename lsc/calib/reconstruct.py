@@ -61,9 +61,6 @@ use ``auto_pad`` or share their weight initializer with another node.
 
 from __future__ import annotations
 
-import contextlib
-import ctypes
-import functools
 import time
 from dataclasses import dataclass
 from typing import Callable
@@ -75,6 +72,8 @@ from onnx import numpy_helper
 from lsc.calib import bias_correction, fixpos
 from lsc.calib.observer_chain import ObserverChain
 from lsc.errors import LscInternalError
+from lsc.ir.blas import one_blas_thread as _one_blas_thread
+from lsc.ir.conv_patches import ConvGeometry, conv_geometry, onnx_layout, patches, weight_layout
 from lsc.ir.graph import attr, initializer_map
 from lsc.ir.progress import OFF, Progress
 
@@ -97,16 +96,6 @@ class ReconConfig:
     threads: int = 1                  # ORT intra-op threads of the float target pass
 
 
-@dataclass(frozen=True)
-class _Geometry:
-    kh: int
-    kw: int
-    stride: tuple[int, int]
-    dilation: tuple[int, int]
-    pads: tuple[int, int, int, int]   # top, left, bottom, right
-    group: int
-
-
 _ACT_FORWARD: dict[str | None, Callable] = {
     None: lambda y, s: y,
     "Relu": lambda y, s: np.maximum(y, 0),
@@ -116,51 +105,6 @@ _ACT_FORWARD: dict[str | None, Callable] = {
     "HardSigmoid": lambda y, s: np.clip(np.float32(s.act_alpha) * y + np.float32(s.act_beta),
                                         0, 1),
 }
-
-
-@functools.lru_cache(maxsize=1)
-def _openblas() -> tuple[Callable, Callable] | None:
-    """(get_num_threads, set_num_threads) of the OpenBLAS numpy has loaded (found in
-    /proc/self/maps; numpy's wheels bundle scipy-openblas, whose symbols carry a prefix and
-    a ``64_`` suffix), or None where there is none (another BLAS, not Linux)."""
-    try:
-        with open("/proc/self/maps") as f:
-            libs = sorted({ln.split()[-1] for ln in f if "openblas" in ln.lower()
-                           and ln.split()[-1].startswith("/")})
-    except OSError:
-        return None
-    for path in libs:
-        try:
-            lib = ctypes.CDLL(path)
-        except OSError:
-            continue
-        for pre, suf in (("scipy_openblas", "64_"), ("scipy_openblas", ""), ("openblas", "64_"),
-                         ("openblas", "")):
-            get, put = f"{pre}_get_num_threads{suf}", f"{pre}_set_num_threads{suf}"
-            if hasattr(lib, get) and hasattr(lib, put):
-                return getattr(lib, get), getattr(lib, put)
-    return None
-
-
-@contextlib.contextmanager
-def _one_blas_thread():
-    """numpy's BLAS on one thread inside: the gradient steps' matmuls are small (at most a
-    few hundred rows by a few thousand), where a second OpenBLAS thread gains little on an
-    idle machine and, on a shared one, spins waiting for a core (10-30x slower measured
-    on the 2-core box under load; docs/calibration.md). One thread also makes the sums'
-    order independent of the machine's core count. Yields the setting (1, or None when
-    the BLAS is not an OpenBLAS it can find)."""
-    blas = _openblas()
-    if blas is None:
-        yield None
-        return
-    get, put = blas
-    before = int(get())
-    put(1)
-    try:
-        yield 1
-    finally:
-        put(before)
 
 
 def _skip_reason(spec, node, inits, uses) -> str | None:
@@ -178,19 +122,11 @@ def _skip_reason(spec, node, inits, uses) -> str | None:
     return None
 
 
-def _geometry(node, w: np.ndarray) -> _Geometry:
-    kh, kw = int(w.shape[2]), int(w.shape[3])
-    pads = tuple(int(v) for v in (attr(node, "pads", None) or [0, 0, 0, 0]))
-    return _Geometry(kh, kw, tuple(int(v) for v in (attr(node, "strides", None) or [1, 1])),
-                     tuple(int(v) for v in (attr(node, "dilations", None) or [1, 1])),
-                     (pads[0], pads[1], pads[2], pads[3]), int(attr(node, "group", 1) or 1))
-
-
 class _Samples:
     """One conv's gathered data: training and held-back patches (g, P, kh·kw·cin/g) and
     their targets (P, cout), appended image by image."""
 
-    def __init__(self, index: int, geo: _Geometry, cfg: ReconConfig):
+    def __init__(self, index: int, geo: ConvGeometry, cfg: ReconConfig):
         self.index, self.geo, self.cfg = index, geo, cfg
         self.parts: dict[str, list] = {"xt": [], "xh": [], "tt": [], "th": []}
         self.where: list[tuple[np.ndarray, np.ndarray]] = []     # per image (train, held)
@@ -210,19 +146,8 @@ class _Samples:
 
     def add_input(self, n: int, x: np.ndarray, out_hw: tuple[int, int]) -> None:
         """Image ``n``'s input (1, C, H, W) at the sampled positions of an (ho, wo) output."""
-        geo = self.geo
-        t, l, bo, r = geo.pads
-        x = np.pad(np.asarray(x, np.float32)[0].transpose(1, 2, 0), ((t, bo), (l, r), (0, 0)))
         for key, flat in zip(("xt", "xh"), self._positions(n, *out_hw)):
-            oy, ox = np.divmod(flat, out_hw[1])
-            iy = oy[:, None] * geo.stride[0] + np.arange(geo.kh) * geo.dilation[0]
-            ix = ox[:, None] * geo.stride[1] + np.arange(geo.kw) * geo.dilation[1]
-            p = x[iy[:, :, None], ix[:, None, :]]                       # (P, kh, kw, cin)
-            g = geo.group
-            p = p.reshape(len(flat), geo.kh, geo.kw, g, x.shape[2] // g)
-            p = p.transpose(3, 0, 1, 2, 4)
-            kk = geo.kh * geo.kw * (x.shape[2] // g)
-            self.parts[key].append(np.ascontiguousarray(p.reshape(g, len(flat), kk)))
+            self.parts[key].append(patches(x, self.geo, flat, out_hw[1]))
 
     def add_target(self, n: int, y: np.ndarray) -> None:
         """Image ``n``'s float fused output (1, cout, ho, wo) at the sampled positions."""
@@ -243,7 +168,7 @@ class _Layer:
     """One conv's reconstruction problem: the weight layout (g, cout/g, kh·kw·cin/g) matching
     the patches, the bias, the position and the gathered samples."""
 
-    def __init__(self, spec, geo: _Geometry, w, b, pos: int, samples: _Samples):
+    def __init__(self, spec, geo: ConvGeometry, w, b, pos: int, samples: _Samples):
         self.spec, self.geo, self.pos = spec, geo, pos
         self.xt, self.tt, self.xh, self.th = samples.arrays()
         if not self.th.shape[0]:            # too few images of a tiny map to hold any back
@@ -251,9 +176,7 @@ class _Layer:
         self.cout, self.cpg = int(w.shape[0]), int(w.shape[1])
         g = geo.group
         self.opg = self.cout // g
-        wl = w.astype(np.float64).reshape(g, self.opg, self.cpg, geo.kh, geo.kw)
-        self.w_int = np.ascontiguousarray(wl.transpose(0, 1, 3, 4, 2).reshape(g, self.opg, -1)
-                                          * 2.0 ** pos)
+        self.w_int = weight_layout(w.astype(np.float64), geo) * 2.0 ** pos
         self.b = (np.zeros(self.cout, np.float32) if b is None else b.astype(np.float32))
         self.t2 = float(np.mean(np.square(self.tt, dtype=np.float64))) or 1.0
         self.t2_held = float(np.mean(np.square(self.th, dtype=np.float64))) or 1.0
@@ -269,9 +192,7 @@ class _Layer:
         return float(np.mean(np.square(a - self.th, dtype=np.float64)) / self.t2_held)
 
     def to_onnx_layout(self, q: np.ndarray) -> np.ndarray:
-        g, geo = self.geo.group, self.geo
-        return (q.reshape(g, self.opg, geo.kh, geo.kw, self.cpg).transpose(0, 1, 4, 2, 3)
-                .reshape(self.cout, self.cpg, geo.kh, geo.kw))
+        return onnx_layout(q, self.geo, self.cpg)
 
 
 def _h(v: np.ndarray) -> np.ndarray:
@@ -429,7 +350,7 @@ class _Run:
         for c in convs:
             by_qp.setdefault(c.qpoint, []).append(c)
         chain = ObserverChain(self.model, list(by_qp), self.cfg.threads)
-        got = {c.node: _Samples(self.order[c.node], _geometry(self.nodes[c.node],
+        got = {c.node: _Samples(self.order[c.node], conv_geometry(self.nodes[c.node],
                                                               self.weights(c)[0]), self.cfg)
                for c in convs}
         for n, feed in enumerate(self.feeds()):

@@ -110,6 +110,11 @@ def cli(debug: bool, quiet: bool) -> None:
               "passes, to see the fallbacks of the unmodified graph.")
 @click.option("--no-silu-compensation", is_flag=True,
               help="SiLU→HardSwish without the bias compensation of the following convs.")
+@click.option("--silu-reconstruct", type=click.Choice(["auto", "on", "off"]), default="auto",
+              show_default=True,
+              help="Refit the convs around SiLU→HardSwish to match the original model (auto: "
+                   "when the head-branch or detection fidelity is below the threshold; "
+                   "docs/passes.md).")
 @click.option("--dump-after", type=click.Path(path_type=Path), default=None,
               help="Write the model after each pass into this directory.")
 @click.option("--sensitivity", is_flag=True,
@@ -128,7 +133,7 @@ def cli(debug: bool, quiet: bool) -> None:
 @quiet_option
 def compile_cmd(model, out_dir, backend, target, backend_options, pass_options, input_shapes, calib, calib_method, calib_pool,
                 calib_size, seed, bias_correction, equalization, preprocess, passes,
-                skip_passes, no_legalize, no_silu_compensation, dump_after, sensitivity,
+                skip_passes, no_legalize, no_silu_compensation, silu_reconstruct, dump_after, sensitivity,
                 reconstruct, reconstruct_iters, refine_positions, as_json, debug):
     """Compile MODEL.onnx into OUT_DIR (optimized.onnx, quantized.onnx, model.xmodel, report.json)."""
     from lsc import api
@@ -142,7 +147,8 @@ def compile_cmd(model, out_dir, backend, target, backend_options, pass_options, 
         calib=calib, calib_method=calib_method, calib_pool=calib_pool, calib_size=calib_size,
         seed=seed, bias_correction=bias_correction, equalization=equalization,
         preprocess=preprocess, skip_passes=skip_passes, legalize=not no_legalize,
-        silu_compensation=not no_silu_compensation, dump_after=dump_after,
+        silu_compensation=not no_silu_compensation, silu_reconstruct=silu_reconstruct,
+        dump_after=dump_after,
         sensitivity=sensitivity, reconstruct=reconstruct, reconstruct_iters=reconstruct_iters,
         refine_positions=refine_positions, debug=_DEBUG["on"])
     if as_json:

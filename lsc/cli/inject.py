@@ -43,14 +43,17 @@ def inject_group() -> None:
               help="A run longer than this many golden frames is a DUE.")
 @click.option("--mitigations", default=None, metavar="LIST",
               help="Run with mitigations in place (docs/mitigations.md).")
+@click.option("--tmr-ranking", "tmr_ranking", default=None, metavar="DB|criticality",
+              help="tmr's layer ranking: an unmitigated campaign database of the same binary, or "
+                   "`criticality` (lsc criticality's; default: OUT_DIR/inject.db).")
 @click.option("--workers", type=int, default=1, show_default=True)
 @click.option("--executor", default="local", show_default=True, help="local | ray")
 @click.option("--address", default=None, help="Ray cluster: auto | ray://HOST:PORT (default: a local Ray).")
 @click.option("--json", "as_json", is_flag=True, help="Print the campaign summary as JSON.")
 @quiet_option
 def inject_run_cmd(out_dir, db_path, resume, n, margin, confidence, seed, strata, storages, fault_model,
-                   frames, snapshots, box_iou, mask_tol, conf, due_cycles, mitigations, workers, executor,
-                   address, as_json):
+                   frames, snapshots, box_iou, mask_tol, conf, due_cycles, mitigations, tmr_ranking, workers,
+                   executor, address, as_json):
     """Inject upsets into the binary in OUT_DIR and classify each against the golden run."""
     from lsc import api
 
@@ -58,7 +61,7 @@ def inject_run_cmd(out_dir, db_path, resume, n, margin, confidence, seed, strata
         out_dir, db=db_path, resume=resume, n=n, margin=margin, confidence=confidence, seed=seed,
         strata=strata, storages=storages, fault_model=fault_model, frames=frames,
         snapshots=snapshots, box_iou=box_iou, mask_tol=mask_tol, conf=conf, due_cycles=due_cycles,
-        mitigations=mitigations, workers=workers, executor=executor, address=address,
+        mitigations=mitigations, workers=workers, executor=executor, address=address, tmr_ranking=tmr_ranking,
         log=None if as_json else (lambda msg: click.echo(msg, err=True)),
         progress=_progress().enabled and not as_json)
     if as_json:

@@ -34,6 +34,7 @@ class CompileOptions:
     skip_passes: tuple[str, ...] = ()
     legalize: bool = True
     silu_compensation: bool = True
+    silu_reconstruct: str = "auto"   # --silu-reconstruct: auto | on | off (silu-to-hardswish)
     dump_after: Path | None = None
     fidelity_samples: int = 8
     sensitivity: bool = False        # --sensitivity: per-layer analysis (lsc.calib.sensitivity)
@@ -71,6 +72,8 @@ class CompileOptions:
                                 f"{self.calib_pool}")
         if self.reconstruct_iters is not None and self.reconstruct_iters <= 0:
             raise LscInputError(f"--reconstruct-iters must be positive, got {self.reconstruct_iters}")
+        if self.silu_reconstruct not in ("auto", "on", "off"):
+            raise LscInputError(f"--silu-reconstruct {self.silu_reconstruct!r}: choose auto, on or off")
         if self.equalization not in ("auto", "on", "off"):
             raise LscInputError(f"--equalization {self.equalization!r}: choose auto, on or off")
         if self.preprocess_given and self.calib is None:

@@ -105,6 +105,7 @@ def compile_model(opts: CompileOptions, log: Callable[[str], None] = print,
 
     ctx = PassContext(fidelity_source=source, fidelity_samples=opts.fidelity_samples, oracle=oracle,
                       options={"silu_compensation": opts.silu_compensation,
+                               "silu_reconstruct": opts.silu_reconstruct,
                                **pass_options},
                       debug=opts.debug, log=log)
     manager = PassManager(build_pipeline(pass_names), dump_after=opts.dump_after)
@@ -251,6 +252,7 @@ def _options_json(opts: CompileOptions, pass_names: list[str], qcfg, backend: st
             "calib_size": qcfg.size, "seed": opts.seed, "preprocess": opts.preprocess,
             "bias_correction": opts.bias_correction, "equalization": opts.equalization,
             "passes": pass_names, "legalize": opts.legalize,
-            "silu_compensation": opts.silu_compensation, "sensitivity": opts.sensitivity,
+            "silu_compensation": opts.silu_compensation, "silu_reconstruct": opts.silu_reconstruct,
+            "sensitivity": opts.sensitivity,
             "reconstruct": opts.reconstruct, "reconstruct_iters": opts.reconstruct_iters,
             "refine_positions": opts.refine_positions}

@@ -14,6 +14,8 @@ def format_passes(report: dict[str, Any]) -> str:
             worst = min(fid.items(), key=lambda kv: kv[1]["cosine"])
             line += (f"  min cosine {worst[1]['cosine']:.6f} ({worst[0]}), "
                      f"max rel-L2 {max(v['rel_l2'] for v in fid.values()):.4g}")
+        if (p.get("stats") or {}).get("fidelity_line"):
+            line += f"\n    {p['stats']['fidelity_line']}"
         for bname, c in ((p.get("stats") or {}).get("cost") or {}).items():
             line += (f"  cost on {bname}: {c['instructions']} instructions, {c['cycles']} cycles "
                      f"({100 * c['share_of_total_cycles']:.2f}% of the total)")
@@ -59,6 +61,8 @@ def format_quantization(q: dict[str, Any]) -> str:
     line += f"; equalization {'applied' if eq.get('applied') else 'not applied'} ({eq.get('mode')})"
     if isinstance(bc, dict) and "layers" in bc:
         line += f"; bias correction on {len(bc['layers'])} layers"
+    if err.get("warning"):
+        line += f"\nquantization: warning: {err['warning']}"
     return line
 
 

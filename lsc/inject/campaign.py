@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import socket
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Iterator, Sequence
 
@@ -44,6 +44,8 @@ class Config:
     thresholds: Thresholds = field(default_factory=Thresholds)
     snapshots: int = DEFAULT_SNAPSHOTS
     mitigations: tuple[str, ...] = ()
+    tmr_ranking: tuple[str, ...] = ()            # tmr's layer ranking, resolved by ``prepare``
+    tmr_source: str = ""                         # "campaign" | "criticality" (``--tmr-ranking``)
 
     def checked(self) -> "Config":
         if self.frames < 1:
@@ -61,6 +63,7 @@ class Config:
         d = asdict(self)
         d["fault_model"] = self.fault_model.value
         d["strata"], d["storages"], d["mitigations"] = list(self.strata), list(self.storages), list(self.mitigations)
+        d["tmr_ranking"] = list(self.tmr_ranking)
         return d
 
     def sizes(self) -> Callable[[int], int]:
@@ -74,7 +77,10 @@ class Config:
             return None
         from lsc.inject import mitigations
 
-        return Mitigated(mitigations, mitigations.plan(self.mitigations, target, out_dir, calibration_frames(target)))
+        tmr = "tmr" in self.mitigations
+        return Mitigated(mitigations, mitigations.plan(
+            self.mitigations, target, out_dir, calibration_frames(target),
+            tmr_ranking=self.tmr_ranking if tmr else None, tmr_source=self.tmr_source or "campaign"))
 
 
 class Mitigated:
@@ -84,8 +90,18 @@ class Mitigated:
     def __init__(self, module, plan):
         self.m, self.plan = module, plan
 
-    def __call__(self, target, feeds, flips):
-        return self.m.run_mitigated(target, self.plan, feeds, flips)
+    def __call__(self, target, feeds, flips, **kw):
+        return self.m.run_mitigated(target, self.plan, feeds, flips, **kw)
+
+    @property
+    def plain(self) -> bool:
+        """Whether a run that passed ``screen`` is the plain one (no clamp, no TMR acts in it:
+        SECDED and the CRC act on storage only)."""
+        return not self.plan.clamps and not self.plan.tmr
+
+    def boundaries(self, steps) -> list[int]:
+        """The steps of ``steps`` a mitigated run has a state at (none inside a TMR layer)."""
+        return [s for s in steps if not any(la.first_step < s < la.first_step + la.n_steps for la in self.plan.tmr)]
 
     def screen(self, flips) -> tuple[Outcome, str] | None:
         d = self.m.screen(self.plan, flips)
@@ -155,7 +171,7 @@ class Plan:
 
 
 def _storages(u: Universe, config: Config) -> tuple[str, ...]:
-    known = tuple(u.target.storages)
+    known = tuple(u.storages)
     bad = [s for s in config.storages if s not in known]
     if bad:
         raise LscInputError(f"unknown storage {bad[0]!r} in --storages (known: {', '.join(known)})")
@@ -166,6 +182,7 @@ def prepare(out_dir: Path, db_path: Path, config: Config, resume: bool) -> Plan:
     """Check everything, plan the fault list and create or reopen the database."""
     config = config.checked()
     sha = sha256_of(out_dir)
+    config = _with_tmr_ranking(out_dir, config, sha, None)
     if db_path.exists() and not resume:
         raise LscInputError(f"{db_path} exists: pass --resume to continue it or choose another --db")
     if resume and db_path.exists():
@@ -177,7 +194,7 @@ def prepare(out_dir: Path, db_path: Path, config: Config, resume: bool) -> Plan:
                                                    config.fault_model, storages), config.frames)
     meta = {"sha256": sha, "artifact": _artifact(out_dir)[1].name, "config": config.to_json(),
             "frame_seconds": u.frame_seconds, "faults": len(faults)}
-    rows = [(s, target.storages[s], u.live_exposure(s), u.total_exposure(s)) for s in storages]
+    rows = [(s, u.storages[s], u.live_exposure(s), u.total_exposure(s)) for s in storages]
     done: set[int] = set()
     if db_path.exists():
         con = campaign_db.connect(db_path)
@@ -187,6 +204,27 @@ def prepare(out_dir: Path, db_path: Path, config: Config, resume: bool) -> Plan:
             con.close()
     return Plan(Path(out_dir), db_path, config, sha, faults, [f for f in faults if f.id not in done], strata,
                 meta, rows)
+
+
+def _with_tmr_ranking(out_dir: Path, config: Config, sha: str, source) -> Config:
+    """``config`` with tmr's ranking resolved here, in the driver (workers, Ray's included, see
+    only the artifact): from ``source`` (``--tmr-ranking``), else OUT_DIR/inject.db."""
+    if "tmr" not in config.mitigations:
+        if source is not None:
+            raise LscInputError("--tmr-ranking needs --mitigations tmr")
+        return config
+    if config.tmr_source and source is None:
+        return config
+    from lsc.inject import mitigations
+
+    ranking, where = mitigations.tmr_ranking(source, Path(out_dir), sha)
+    return replace(config, tmr_ranking=ranking, tmr_source=where)
+
+
+def resolve_tmr_ranking(out_dir: Path, config: Config, source: str | Path | None) -> Config:
+    """``--tmr-ranking DB|criticality`` applied to ``config`` (a database of another binary or
+    a mitigated one: LscInputError)."""
+    return _with_tmr_ranking(out_dir, config, sha256_of(out_dir), source)
 
 
 def _open_db(p: Plan):
@@ -207,7 +245,8 @@ def _check_resumable(db_path: Path, sha: str, config: Config) -> None:
         raise LscInputError(f"{db_path} is a campaign of another binary (sha256 "
                             f"{str(meta.get('sha256'))[:12]}…, this one {sha[:12]}…)")
     old = meta.get("config") or {}
-    diff = sorted(k for k, v in config.to_json().items() if old.get(k) != v)
+    defaults = Config().to_json()                # keys a database from before them lacks
+    diff = sorted(k for k, v in config.to_json().items() if old.get(k, defaults.get(k)) != v)
     if diff:
         raise LscInputError(f"{db_path} holds a campaign with other settings ({', '.join(diff)} differ)")
 

@@ -1,12 +1,21 @@
 """One worker's injections: golden runs per frame and one fault at a time (docs/faults.md).
 
-Fast path: the golden run of a frame keeps machine snapshots at up to ``snapshots`` layer
-boundaries (evenly spread over the program; the first DPU step always). An injection
-restores the latest snapshot at or before its step, applies its flips and runs on; at every
-later boundary (for a persistent byte, after its last read) the target compares the machine
-with the golden snapshot there on every byte still live (``FaultTarget.execute(converge=)``)
-and the run stops as masked when they are equal. ``naive`` re-runs the whole frame from its
-input instead (the benchmark's baseline; both give the same outcomes).
+Fast path, first choice: dataflow-aware resumption (``FaultTarget.run_traced``, for the DPU
+``lsc.backends.dpu.dataflow``): the golden run of a frame is recorded unit by unit (a layer's
+instructions, a subgraph's entry and exit, a CPU subgraph) and an injection executes only the
+units whose inputs its corrupted data reaches, from the flip on; it stops as masked once
+nothing that can still matter differs from the golden run. Where the target cannot track a
+fault (an instruction flip that changes what the instruction reads or writes), the snapshot
+path: the golden run keeps machine snapshots at up to ``snapshots`` layer boundaries (evenly
+spread over the program; the first DPU step always); the injection restores the latest
+snapshot at or before its step, applies its flips and runs on; at every later boundary (for
+a persistent byte, after its last read) the target compares the machine with the golden
+snapshot there on every byte still live (``FaultTarget.execute(converge=)``) and the run
+stops as masked when they are equal. A mitigated campaign takes the same paths when its
+mitigations act only on storage (SECDED, CRC: ``screen`` decides, the run is the plain one),
+and the snapshot path through the mitigated run otherwise (clamp, TMR). ``naive`` re-runs
+the whole frame from its input instead (the benchmark's and the tests' baseline; every path
+gives the same outcomes).
 """
 
 from __future__ import annotations
@@ -21,6 +30,7 @@ import numpy as np
 from lsc.backends.base import Detected, FaultTarget
 from lsc.errors import LscInputError
 from lsc.inject.faults import Fault, Universe
+from lsc.inject.host import HOST_STORAGES, HostRunner
 from lsc.inject.outcome import Judge, Outcome, Thresholds
 
 DEFAULT_SNAPSHOTS = 24
@@ -46,6 +56,7 @@ class Golden:
     snapshots: dict
     boundaries: list[int]
     cycles: int | None
+    trace: object | None = None          # the dataflow record (``FaultTarget.trace``)
 
 
 def _same(a: Mapping[str, np.ndarray], b: Mapping[str, np.ndarray]) -> bool:
@@ -69,53 +80,72 @@ def boundaries(target: FaultTarget, k: int) -> list[int]:
 
 class Engine:
     """Runs faults on one FaultTarget; ``runner`` (optional) replaces the plain execution (a
-    mitigated one: ``runner(target, feeds, flips) -> FaultRun``, ``runner.screen(flips)`` ->
-    (outcome, why) or None decided before running) and disables snapshots."""
+    mitigated one: ``runner(target, feeds, flips, resume=, snapshot_at=, converge=) ->
+    FaultRun``, ``runner.screen(flips)`` -> (outcome, why) or None decided before running,
+    ``runner.plain``: whether a run that passed the screen is the plain one,
+    ``runner.boundaries(steps)``: the steps it can take snapshots at). ``dataflow``: try
+    ``FaultTarget.run_traced`` first (False: the snapshot path only)."""
 
     def __init__(self, target: FaultTarget, universe: Universe, frames: list[dict], th: Thresholds,
-                 snapshots: int = DEFAULT_SNAPSHOTS, runner: Callable | None = None):
+                 snapshots: int = DEFAULT_SNAPSHOTS, runner: Callable | None = None, dataflow: bool = True):
         self.target, self.u, self.frames, self.th = target, universe, frames, th
-        self.runner = runner
+        self.runner, self.dataflow = runner, dataflow
         self.bounds = boundaries(target, max(1, snapshots))
         self.persistent = {r.storage for r in target.live if r.persistent}
         self._golden: dict[int, Golden] = {}
         self.judge: Judge | None = None
+        self._host = HostRunner(self)
 
     # ---------------------------------------------------------------- golden
     def golden(self, frame: int) -> Golden:
         if frame not in self._golden:
             feeds = self.frames[frame]
-            if self.runner is not None:
-                run = self.runner(self.target, feeds, ())
+            trace = None
+            if self.runner is not None and not self.runner.plain:
+                run = self.runner(self.target, feeds, (), snapshot_at=self.runner.boundaries(self.bounds))
             else:
                 run = self.target.execute(feeds, snapshot_at=self.bounds)
+                trace = self.target.trace(feeds) if self.dataflow else None
             if self.judge is None:
                 hw = tuple(int(d) for d in self.target.inputs[0].shape[2:4]) if self.target.inputs else (0, 0)
                 self.judge = Judge(run.outputs, hw, self.th)
             self._golden[frame] = Golden(feeds, run.outputs, self.judge.detections(run.outputs),
-                                         dict(run.snapshots), self.bounds, self.target.cycles())
+                                         dict(run.snapshots), sorted(run.snapshots), self.target.cycles(), trace)
         return self._golden[frame]
 
     # ---------------------------------------------------------------- one fault
     def run(self, fault: Fault, naive: bool = False) -> Result:
+        if fault.storage in HOST_STORAGES:
+            return Result(fault.id, *self._host.run(fault))
         g = self.golden(fault.frame)
         flips = fault.flips()
         screened = self.runner.screen(flips) if self.runner is not None else None
         if screened is not None:
             return Result(fault.id, screened[0], screened[1], 0, None)
         try:
-            if self.runner is not None:
-                run = self.runner(self.target, g.feeds, flips)
-            elif naive:
-                run = self.target.execute(g.feeds, faults=flips)
+            if naive:
+                run = self.runner(self.target, g.feeds, flips) if self.runner is not None \
+                    else self.target.execute(g.feeds, faults=flips)
             else:
-                flips = self._deferred(fault, flips)
-                start = g.boundaries[bisect.bisect_right(g.boundaries, flips[0].step) - 1]
-                run = self.target.execute(start=g.snapshots[start], faults=flips,
-                                          converge=self._checks(g, fault, flips[0].step))
+                run = self._fast(g, fault, flips)
         except Detected as exc:
             return Result(fault.id, Outcome.DUE, f"detected: {exc.reason}"[:200], 0, None)
         return self._classify(g, fault, run)
+
+    def _fast(self, g: Golden, fault: Fault, flips: tuple):
+        """The dataflow path where the target tracks the fault, else the snapshot path (a
+        mitigated run with in-run actions: through the runner, flips not deferred: TMR
+        assigns an upset to a copy by its step)."""
+        if self.runner is None or self.runner.plain:
+            run = self.target.run_traced(g.trace, flips) if g.trace is not None else None
+            if run is not None:
+                return run
+            flips = self._deferred(fault, flips)
+        start = g.boundaries[bisect.bisect_right(g.boundaries, flips[0].step) - 1]
+        converge = self._checks(g, fault, flips[0].step)
+        if self.runner is None or self.runner.plain:
+            return self.target.execute(start=g.snapshots[start], faults=flips, converge=converge)
+        return self.runner(self.target, g.feeds, flips, resume=(start, g.snapshots[start]), converge=converge)
 
     def _deferred(self, fault: Fault, flips: tuple) -> tuple:
         """A flip of a persistent byte before its first read moved to that read (nothing

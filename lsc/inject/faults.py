@@ -16,6 +16,9 @@ of storage × time is masked by construction and enters the figures as exposure,
   lower bit b in 0..6; its exposure counts the 7 lower-bit sites per byte).
 - Strata (``--strata``): any combination of ``storage``, ``layer``, ``bit`` (``uniform``:
   one stratum). Each stratum's faults are drawn ∝ exposure inside it.
+- Host storages (``lsc.inject.host``: HOST_IN, HOST_OUT, POST): their ranges' "steps" are
+  host stages; their time is the measured host stages' (``host.HostModel``), their whole
+  frame the host stages plus the DPU frame (the DPU storages keep the DPU frame).
 - Determinism: fault ``i`` of stratum ``h`` comes from its own generator seeded by
   sha256(binary sha256, frames, seed, strata, fault model) and (h, i); its frame is
   ``i mod frames``. The list does not depend on workers, executor or how many faults run.
@@ -25,6 +28,7 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass
+from functools import cached_property
 from enum import Enum
 from typing import Sequence
 
@@ -32,6 +36,7 @@ import numpy as np
 
 from lsc.backends.base import FaultTarget, Flip, LiveIndex, LiveRange, StorageMap
 from lsc.errors import LscInputError
+from lsc.inject.host import HOST_STORAGES, HostModel, host_model
 
 DIMENSIONS = ("storage", "layer", "bit")
 SHARED = "(shared)"                 # layer key of bytes no single layer owns
@@ -116,16 +121,44 @@ class Universe:
         self.frame_seconds = float(cyc[:, 1].max()) / self.hz if len(cyc) else 0.0
         self.step_cum = np.concatenate([[0.0], np.cumsum(np.maximum(cyc[:, 1] - cyc[:, 0], 1.0))])
         self.cyc = cyc
-        self.ranges: tuple[LiveRange, ...] = tuple(target.live)
-        self.seconds = np.array([self._seconds(r) for r in self.ranges])
-        self.sites_steps = np.array([target.n_steps if r.persistent else r.last_step - r.first_step + 1
-                                     for r in self.ranges])
-        self._index = LiveIndex(self.ranges)
+        self._index = LiveIndex(target.live)
+        self._host: HostModel | None | bool = False          # built when sampling first needs it
+
+    @property
+    def host(self) -> HostModel | None:
+        """The host storages' model (None: the target has no host side); measured host stage
+        times are read from (or, the first time, recorded into) OUT_DIR."""
+        if self._host is False:
+            self._host = host_model(self.target, self.frame_seconds)
+        return self._host
+
+    @property
+    def storages(self) -> dict[str, int]:
+        """Every storage's bytes: the target's and the host storages."""
+        return {**self.target.storages, **(self.host.plan.sizes if self.host else {})}
+
+    @cached_property
+    def ranges(self) -> tuple[LiveRange, ...]:
+        return tuple(self.target.live) + (tuple(self.host.plan.ranges()) if self.host else ())
+
+    @cached_property
+    def seconds(self) -> np.ndarray:
+        return np.array([self._seconds(r) for r in self.ranges])
+
+    @cached_property
+    def sites_steps(self) -> np.ndarray:
+        return np.array([self._steps(r) if r.persistent else r.last_step - r.first_step + 1 for r in self.ranges])
+
+    def _steps(self, r: LiveRange) -> int:
+        return len(self.host.plan.stages) if r.storage in HOST_STORAGES else self.target.n_steps
 
     def _seconds(self, r: LiveRange) -> float:
         """The frame time a range covers: the whole frame when persistent, else its steps'
         shares (each instruction's share of the frame ∝ its duration, so ranges that do not
-        share steps never count the same time twice, even where the engines overlap)."""
+        share steps never count the same time twice, even where the engines overlap); a host
+        range: its host stages' measured time."""
+        if r.storage in HOST_STORAGES:
+            return self.host.range_seconds(r)
         if r.persistent or self.step_cum[-1] == 0:
             return self.frame_seconds
         share = (self.step_cum[r.last_step + 1] - self.step_cum[r.first_step]) / self.step_cum[-1]
@@ -137,7 +170,10 @@ class Universe:
         return r.nbytes * (1 if per_position else self.model.positions) * float(self.seconds[r_index])
 
     def total_exposure(self, storage: str) -> float:
-        """bit·s of a whole storage over the frame (live and dead)."""
+        """bit·s of a whole storage over the frame (live and dead; a host storage: over the
+        host frame)."""
+        if storage in HOST_STORAGES:
+            return self.storages[storage] * self.model.positions * self.host.frame_seconds
         return self.target.storages[storage] * self.model.positions * self.frame_seconds
 
     def live_exposure(self, storage: str) -> float:
@@ -159,7 +195,9 @@ class Universe:
     def draw_step(self, r: LiveRange, u: float) -> int:
         """The step of an upset drawn at time fraction ``u`` of the range. A persistent
         range is exposed the whole frame: an upset after its last read reaches the next
-        frame, present from its start: step 0."""
+        frame, present from its start: step 0. A host range: its host stage."""
+        if r.storage in HOST_STORAGES:
+            return self.host.draw_stage(r, u)
         if not r.persistent:
             return self._weighted_step(r.first_step, r.last_step, u)
         s = self._weighted_step(0, self.target.n_steps - 1, u)

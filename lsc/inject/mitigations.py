@@ -154,6 +154,7 @@ def measured_ranking(db_path: Path, sha256: str | None = None) -> tuple[str, ...
     of the per-frame critical-SDC rate)."""
     from lsc.inject import db as campaign_db
     from lsc.inject.faults import SHARED
+    from lsc.inject.host import HOST_STORAGES
     from lsc.inject.outcome import Outcome
 
     con = campaign_db.connect(Path(db_path))
@@ -161,20 +162,42 @@ def measured_ranking(db_path: Path, sha256: str | None = None) -> tuple[str, ...
         meta = campaign_db.meta(con)
         live = {row[0]: row[5] for row in campaign_db.rows(con, "strata")}
         faults = con.execute("SELECT stratum, layer, outcome FROM faults").fetchall()
+        host = {r for (r,) in con.execute(                              # host buffers are no DPU layers
+            f"SELECT DISTINCT layer FROM faults WHERE storage IN ({','.join('?' * len(HOST_STORAGES))})",
+            HOST_STORAGES)}
     finally:
         con.close()
     if (meta.get("config") or {}).get("mitigations"):
         raise LscInputError(f"{db_path} is a mitigated campaign: tmr ranks layers by an unmitigated one")
     if sha256 is not None and meta.get("sha256") != sha256:
-        raise LscInputError(f"{db_path} is a campaign of another binary")
+        raise LscInputError(f"{db_path} is a campaign of another binary (sha256 "
+                            f"{str(meta.get('sha256'))[:12]}…, this one {sha256[:12]}…)")
     done: dict[int, int] = {}
     for st, _, _ in faults:
         done[st] = done.get(st, 0) + 1
     score: dict[str, float] = {}
     for st, layer, outcome in faults:
-        if outcome == Outcome.CRITICAL.value and layer != SHARED:
+        if outcome == Outcome.CRITICAL.value and layer != SHARED and layer not in host:
             score[layer] = score.get(layer, 0.0) + live[st] / done[st]
     return tuple(sorted(score, key=lambda n: (-score[n], n)))
+
+
+#: ``--tmr-ranking`` value naming the ``lsc criticality`` ranking (anything else: a database).
+CRITICALITY = "criticality"
+
+
+def tmr_ranking(source: str | Path | None, out_dir: Path, sha256: str) -> tuple[tuple[str, ...], str]:
+    """``--tmr-ranking``: (layer names, "campaign" | "criticality"): ``criticality`` takes
+    ``lsc criticality``'s ranking of OUT_DIR; a path, the measured ranking of that unmitigated
+    campaign database of the same binary (``sha256``); None, OUT_DIR/inject.db's."""
+    if str(source) == CRITICALITY:
+        return criticality_ranking(Path(out_dir)), "criticality"
+    db_path = Path(out_dir) / RANKING_DB if source is None else Path(source)
+    if source is None and not db_path.is_file():
+        raise LscInputError(f"tmr needs the campaign's measured layer ranking: run an unmitigated "
+                            f"`lsc inject run {out_dir}` first ({db_path}), pass --tmr-ranking DB|criticality, "
+                            f"or use tmr-crit")
+    return measured_ranking(db_path, sha256), "campaign"
 
 
 def _campaign_ranking(out_dir: Path) -> tuple[str, ...]:
@@ -183,12 +206,8 @@ def _campaign_ranking(out_dir: Path) -> tuple[str, ...]:
     from lsc.backends import registry
     from lsc.compiler import report as report_io
 
-    db_path = Path(out_dir) / RANKING_DB
-    if not db_path.is_file():
-        raise LscInputError(f"tmr needs the campaign's measured layer ranking: run an unmitigated "
-                            f"`lsc inject run {out_dir}` first ({db_path}), or use tmr-crit")
     artifact = Path(out_dir) / registry.get(report_io.load(out_dir)["backend"]).artifact
-    return measured_ranking(db_path, hashlib.sha256(artifact.read_bytes()).hexdigest())
+    return tmr_ranking(None, Path(out_dir), hashlib.sha256(artifact.read_bytes()).hexdigest())[0]
 
 
 def _runnable(target: FaultTarget) -> list[FaultLayer]:
@@ -236,13 +255,14 @@ def _static_images(target: FaultTarget, feeds: Mapping) -> tuple[tuple[str, byte
 
 
 def plan(names: str | Sequence[str], target: FaultTarget, out_dir: Path, frames: Sequence[Mapping], *,
-         tmr_k: int = 3, tmr_ranking: Sequence[str] | None = None,
+         tmr_k: int = 3, tmr_ranking: Sequence[str] | None = None, tmr_source: str = "campaign",
          scrub_period_frames: int = 1) -> MitigationPlan:
     """Everything the named mitigations need, measured once: clamp bounds from golden runs
     on ``frames`` (calibration frames, distinct from the campaign's), the TMR layers, the
     golden images and CRCs of INSTR and PARAM, the cycle-model constants. ``tmr`` takes the
     k layers of ``tmr_ranking`` (default: ``measured_ranking`` of the unmitigated campaign
-    database OUT_DIR/inject.db); ``tmr-crit`` the k that ``lsc criticality`` ranks first."""
+    database OUT_DIR/inject.db; ``tmr_source`` says where a given one came from, "campaign" or
+    "criticality"); ``tmr-crit`` the k that ``lsc criticality`` ranks first."""
     names = parse(names if isinstance(names, str) else ",".join(names))
     if not frames:
         raise LscInputError("mitigations need at least one calibration frame")
@@ -255,7 +275,8 @@ def plan(names: str | Sequence[str], target: FaultTarget, out_dir: Path, frames:
         kw["clamps"] = _clamps(target, frames)
     if "tmr" in names:
         ranking = _campaign_ranking(Path(out_dir)) if tmr_ranking is None else tmr_ranking
-        kw["tmr"], kw["tmr_source"] = _tmr_layers(target, ranking, tmr_k), "campaign"
+        kw["tmr"] = _tmr_layers(target, ranking, tmr_k)
+        kw["tmr_source"] = "campaign" if tmr_ranking is None else tmr_source
     if "tmr-crit" in names:
         kw["tmr"] = _tmr_layers(target, criticality_ranking(Path(out_dir)), tmr_k)
         kw["tmr_source"] = "criticality"
@@ -561,7 +582,7 @@ def _cost_tmr(plan: MitigationPlan, sm: StorageMap) -> Cost:
         mem += (TMR_COPIES - 1) * n
         vote_cycles = plan.engine.misc_pass(TMR_COPIES * n) + _ddr_cycles((TMR_COPIES + 1) * n, plan.engine, sm)
         cyc += (TMR_COPIES - 1) * _layer_span(sm, la.name) + vote_cycles
-    name = "tmr" if plan.tmr_source == "campaign" else "tmr-crit"
+    name = "tmr" if "tmr" in plan.names else "tmr-crit"
     return Cost(name, mem, cyc, f"{len(plan.tmr)} layers: 2 extra runs of each layer's cycle-model "
                 f"span + a vote (MISC pass over 3 copies + DDR moves of 3 copies in, 1 out); "
                 f"2 extra output buffers")

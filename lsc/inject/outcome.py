@@ -12,7 +12,10 @@
   run longer than ``due_cycles`` × the golden frame's cycles.
 
 Detections are those of ``lsc.tasks.yoloseg.YoloSegPostprocessor`` at ``conf`` (default
-the display threshold of ``lsc eval``) with ``lsc eval``'s NMS IoU and detection cap.
+the display threshold of ``lsc eval``) with ``lsc eval``'s NMS IoU and detection cap. Non-finite
+values (a host float upset can make NaN or Inf) are judged through the detections: a faulty
+detection whose score is not ≥ ``conf`` (NaN included) is not a detection, a non-finite box
+matches nothing; a NaN the post-processing drops (a non-candidate anchor) changes nothing.
 """
 
 from __future__ import annotations
@@ -96,12 +99,16 @@ class Judge:
         """(tolerable or critical, why) for outputs that differ from the golden ones."""
         if self.post is None:
             return Outcome.CRITICAL, "outputs differ (no detection head to judge)"
-        if not all(np.isfinite(v).all() for v in outputs.values()):
-            return Outcome.CRITICAL, "non-finite output"
-        return self.compare(golden, self.detections(outputs))
+        with np.errstate(all="ignore"):
+            return self.compare(golden, self.detections(outputs))
 
     def compare(self, g, f) -> tuple[Outcome, str]:
-        ious = _box_iou(g.boxes, f.boxes)
+        with np.errstate(invalid="ignore"):
+            keep = np.asarray(f.scores >= self.th.conf)
+        if not keep.all():                       # a corrupted score below the threshold
+            f = type(f)(f.boxes[keep], f.scores[keep], f.classes[keep], f.masks[keep])
+        with np.errstate(all="ignore"):
+            ious = _box_iou(g.boxes, f.boxes)
         used = np.zeros(len(f), bool)
         for i in np.argsort(-g.scores, kind="stable"):
             cand = np.where(~used & (ious[i] >= self.th.box_iou), ious[i], -1.0)

@@ -16,7 +16,8 @@ from lsc.analysis.criticality import REGION_BLOCK
 from lsc.analysis.severity import MeasuredOutcome, MeasuredSeverity
 from lsc.errors import LscInputError
 from lsc.inject import db as campaign_db
-from lsc.inject.faults import SHARED
+from lsc.inject.faults import SHARED, FaultModel
+from lsc.inject.host import HOST_STORAGES, HostStorage
 from lsc.inject.outcome import OUTCOMES, Outcome
 from lsc.inject.stats import Rate, wilson
 
@@ -63,6 +64,7 @@ class _Tables:
     critical: tuple[tuple, ...]        # (layer, stratum, count) of critical SDCs
     done: int
     reasons: tuple[tuple, ...]         # (outcome, reason, count)
+    host_layers: frozenset = frozenset()   # "layer" keys of host faults (host buffer names)
 
     @property
     def confidence(self) -> float:
@@ -82,7 +84,10 @@ def _load(db_path: Path) -> _Tables:
             tuple(con.execute("SELECT layer, stratum, COUNT(*) FROM faults WHERE outcome = ? GROUP BY 1, 2",
                               (Outcome.CRITICAL.value,))),
             con.execute("SELECT COUNT(*) FROM faults").fetchone()[0],
-            tuple(con.execute("SELECT outcome, reason, COUNT(*) FROM faults GROUP BY 1, 2 ORDER BY 1, 3 DESC")))
+            tuple(con.execute("SELECT outcome, reason, COUNT(*) FROM faults GROUP BY 1, 2 ORDER BY 1, 3 DESC")),
+            frozenset(r for (r,) in con.execute(
+                f"SELECT DISTINCT layer FROM faults WHERE storage IN ({','.join('?' * len(HOST_STORAGES))})",
+                HOST_STORAGES)))
     finally:
         con.close()
 
@@ -115,6 +120,9 @@ def _storage_rows(t: _Tables) -> tuple[list[dict], dict]:
             row["vulnerable_bit_s"][o.value] = [v * live for v in (r.p, r.lo, r.hi)]
             whole[o.value] = [w + v * live for w, v in zip(whole[o.value], (r.p, r.lo, r.hi))]
         rows.append(row)
+    crit = whole[Outcome.CRITICAL.value][0]
+    for row in rows:
+        row["critical_share"] = row["vulnerable_bit_s"][Outcome.CRITICAL.value][0] / crit if crit else 0.0
     return rows, {"total_exposure_bit_s": total, "vulnerable_bit_s": whole,
                   "uniform_rates": {o: [v / total if total else 0.0 for v in vals] for o, vals in whole.items()}}
 
@@ -128,7 +136,7 @@ def _layer_rows(t: _Tables) -> list[dict]:
         crit[layer] = crit.get(layer, 0.0) + k * weight.get(str(sid), 0.0)
     return [{"layer": g.key, "done": g.n, "counts": g.counts,
              "critical_or_due": _rate_json(wilson(sum(g.counts.get(b, 0) for b in BAD), g.n, t.confidence)),
-             "critical_bit_s": crit.get(g.key, 0.0)} for g in t.layers]
+             "critical_bit_s": crit.get(g.key, 0.0), "host": g.key in t.host_layers} for g in t.layers]
 
 
 def summarize(db_path: Path) -> dict:
@@ -189,7 +197,8 @@ def _pct(r: dict) -> str:
     if r["n"] == 0:
         return "—"
     if r["rule_of_three"]:
-        return f"0 (<{100 * r['hi']:.2g}%)"
+        hi = 100 * r["hi"]
+        return f"0 (<{hi:.2g}%)" if hi < 100 else "0 (<100%)"
     return f"{100 * r['p']:.2f}% [{100 * r['lo']:.2f}, {100 * r['hi']:.2f}]"
 
 
@@ -206,10 +215,16 @@ def format_text(s: dict) -> str:
              f"{c['frames']} frame(s) of {1e3 * s['frame_seconds']:.3f} ms, seed {c['seed']}; "
              f"rates among live upsets, {100 * s['confidence']:g}% Wilson intervals", ""]
     outs = [o.value for o in OUTCOMES]
-    lines += _table(["storage", "done", "live share"] + outs + ["critical, uniform model"],
+    lines += _table(["storage", "done", "live share"] + outs + ["critical, uniform model", "share of critical bit·s"],
                     [[r["storage"], r["done"], f"{100 * r['live_share']:.3g}%"]
                      + [_pct(r["rates"][o]) for o in outs]
-                     + [f"{r['uniform_rates']['critical_sdc'][0]:.3g}"] for r in s["storages"]])
+                     + [f"{r['uniform_rates']['critical_sdc'][0]:.3g}", f"{100 * r.get('critical_share', 0):.3g}%"]
+                     for r in s["storages"]])
+    host = [r for r in s["storages"] if r["storage"] in HOST_STORAGES and r["bytes"]]
+    if host:
+        per = host[0]["total_exposure_bit_s"] / (host[0]["bytes"] * FaultModel(c["fault_model"]).positions)
+        lines += [f"host storages ({', '.join(r['storage'] for r in host)}): exposed over the host frame of "
+                  f"{1e3 * per:.3f} ms (measured host stages + the DPU frame)"]
     w = s["whole_machine"]
     lines += ["", "whole machine (uniform over storage bits × frame time): "
               + ", ".join(f"{o} {v[0]:.3g} [{v[1]:.3g}, {v[2]:.3g}]" for o, v in w["uniform_rates"].items()
@@ -232,7 +247,8 @@ def format_text(s: dict) -> str:
     top = sorted(s["layers"], key=lambda r: (-r["critical_or_due"]["lo"], r["layer"]))[:15]
     lines += ["", "most vulnerable layers (critical SDC or DUE among their live upsets; by lower bound):"]
     lines += _table(["layer", "done", "critical or DUE"],
-                    [[r["layer"], r["done"], _pct(r["critical_or_due"])] for r in top])
+                    [[r["layer"] + (" (host buffer)" if r.get("host") else ""), r["done"],
+                      _pct(r["critical_or_due"])] for r in top])
     return "\n".join(lines)
 
 
@@ -279,9 +295,10 @@ def plot(s: dict, out: Path) -> list[Path]:
     return files
 
 
-#: Fault-injection storages → the criticality model's DPU blocks (the fetched instruction
-#: register is the instruction stream's; the three on-chip banks are one block).
-STORAGE_BLOCK = dict(REGION_BLOCK, IREG=REGION_BLOCK["INSTR"])
+#: Fault-injection storages → the criticality model's blocks (the fetched instruction
+#: register is the instruction stream's; the three on-chip banks are one block; the host
+#: storages: ``HostStorage.block``).
+STORAGE_BLOCK = dict(REGION_BLOCK, IREG=REGION_BLOCK["INSTR"], **{h.value: h.block for h in HostStorage})
 #: A DPU layer takes its own measured severity only with at least this many upsets.
 MIN_LAYER_UPSETS = 30
 
@@ -296,9 +313,10 @@ def _pooled(storages: list[dict]) -> MeasuredOutcome:
 
 
 def measured_severity(s: dict, source: str) -> MeasuredSeverity:
-    """The campaign summary ``s`` as ``lsc criticality --measured`` reads it: per DPU block,
-    the outcome shares of its storages' live upsets pooled by live exposure (bit·s); per DPU
-    layer with at least ``MIN_LAYER_UPSETS`` upsets, that layer's shares."""
+    """The campaign summary ``s`` as ``lsc criticality --measured`` reads it: per block (the
+    DPU's, and the host storages' dpu_runtime and postproc), the outcome shares of its
+    storages' live upsets pooled by live exposure (bit·s); per DPU layer with at least
+    ``MIN_LAYER_UPSETS`` upsets, that layer's shares (host buffers are no layers)."""
     if s["config"].get("mitigations"):
         raise LscInputError(f"{source} was run with mitigations in place; --measured needs an "
                             "unmitigated campaign")
@@ -309,6 +327,7 @@ def measured_severity(s: dict, source: str) -> MeasuredSeverity:
     layers = {r["layer"]: MeasuredOutcome(r["done"], r["counts"].get("critical_sdc", 0) / r["done"],
                                           r["counts"].get("due", 0) / r["done"],
                                           r["counts"].get("tolerable_sdc", 0) / r["done"])
-              for r in s["layers"] if r["layer"] != SHARED and r["done"] >= MIN_LAYER_UPSETS}
+              for r in s["layers"] if r["layer"] != SHARED and r["done"] >= MIN_LAYER_UPSETS
+              and not r.get("host")}
     return MeasuredSeverity(source, s["sha256"], {b: _pooled(v) for b, v in by_block.items()},
                             layers)

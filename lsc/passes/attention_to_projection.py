@@ -55,13 +55,13 @@ attention's O(P²).
 Fidelity (the PassManager also records every output). Measured on held-out feeds, the
 ones after the fitting ones (``activation_stats.fit_and_holdout``; when the source has
 fewer than 2n feeds, the ones it has are halved): the block's ``y`` in context (R², rel.
-L2), every model output, and, where the outputs look like a YOLO-seg export (a 3-D
-``(1, 4 + nc + nm, A)`` and a 4-D ``(1, nm, h, w)``), per head branch: ``box`` (rows
-0-3), ``cls`` (the nc sigmoid scores), ``mask_coef`` (nm rows) and ``proto`` (cosine,
-rel. L2, R² around the branch mean). Task level: both models' outputs through
-``lsc.tasks.yoloseg.YoloSegPostprocessor`` (conf 0.25, IoU 0.7), detections matched
-greedily by box IoU ≥ 0.5 with the same class: counts, agreement F1 (2·matched / (n_ref +
-n_new)), mean box IoU and mean mask IoU of the matched pairs.
+L2), every model output, and, where the outputs look like a YOLOv8 export (segmentation
+or detection, ``lsc.passes.fidelity.yolo_layout``), per head branch: ``box`` (rows 0-3),
+``cls`` (the nc sigmoid scores), ``mask_coef`` (nm rows) and ``proto`` (cosine, rel. L2,
+R² around the branch mean). Task level (``lsc.passes.fidelity.DetectionAgreement``): both
+models' outputs decoded (conf 0.25, NMS IoU 0.7), detections matched greedily by box IoU ≥
+0.5 with the same class: counts, agreement F1 (2·matched / (n_ref + n_new)), mean box IoU
+and mean mask IoU of the matched pairs.
 
 Threshold. ``ctx.options['attention_projection_min_cosine']`` (default
 ``DEFAULT_MIN_COSINE`` = 0.99): the rewrite is kept only when the smallest cosine over the
@@ -92,11 +92,11 @@ from onnx import helper, numpy_helper
 from lsc.errors import LscInputError
 from lsc.ir.graph import attr, remove_unused_initializers, topological_sort, value_shapes
 from lsc.passes import activation_stats as st
+from lsc.passes import fidelity as fd
 from lsc.passes.base import GraphView, Pass, PassContext, PassResult, infer_shapes, register
 
 DEFAULT_MIN_COSINE = 0.99
 RHO = (1e-2, 1.0, 1e2, 1e4)
-MATCH_IOU = 0.5
 
 
 @dataclass
@@ -481,29 +481,6 @@ class _Session:
         return dict(zip(self.names, self.sess.run(self.names, feed)))
 
 
-class _Agreement:
-    """Streaming cosine / rel. L2 / R² of candidate vs reference arrays, per key (float64)."""
-
-    def __init__(self):
-        self.acc: dict[str, np.ndarray] = {}
-
-    def add(self, key: str, ref: np.ndarray, new: np.ndarray) -> None:
-        r = np.asarray(ref, np.float64).ravel()
-        c = np.asarray(new, np.float64).ravel()
-        d = c - r
-        v = np.array([r.size, r.sum(), r @ r, c @ c, r @ c, d @ d])
-        self.acc[key] = self.acc.get(key, 0.0) + v
-
-    def result(self) -> dict[str, dict[str, float]]:
-        out = {}
-        for k, (n, sr, rr, cc, rc, dd) in self.acc.items():
-            sst = rr - sr * sr / n if n else 0.0
-            out[k] = {"cosine": float(rc / np.sqrt(rr * cc)) if rr > 0 and cc > 0 else float(rr == cc),
-                      "rel_l2": float(np.sqrt(dd / rr)) if rr > 0 else float(np.sqrt(dd)),
-                      "r2": float(1 - dd / sst) if sst > 0 else float(dd == 0)}
-        return out
-
-
 class _BlockError:
     """Streaming R² (vs the per-channel mean) and rel. L2 of a block output (N, C, H, W)."""
 
@@ -523,90 +500,6 @@ class _BlockError:
         sst = self.tt - float((np.asarray(self.ch) ** 2).sum()) / max(self.n, 1)
         return {"r2": 1 - self.sse / sst if sst > 0 else float(self.sse == 0),
                 "rel_l2": float(np.sqrt(self.sse / self.tt)) if self.tt > 0 else float(np.sqrt(self.sse))}
-
-
-def yoloseg_layout(outputs: dict[str, np.ndarray]) -> tuple[str, str, int, int] | None:
-    """(output0 name, output1 name, nc, nm) when the outputs look like a YOLO-seg export."""
-    three = [(n, v.shape) for n, v in outputs.items() if v.ndim == 3 and v.shape[0] == 1]
-    four = [(n, v.shape) for n, v in outputs.items() if v.ndim == 4 and v.shape[0] == 1]
-    for n0, s0 in three:
-        for n1, s1 in four:
-            nm = s1[1]
-            if s0[1] > 4 + nm:
-                return n0, n1, int(s0[1] - 4 - nm), int(nm)
-    return None
-
-
-def branches(out: dict[str, np.ndarray], layout) -> dict[str, np.ndarray]:
-    """The YOLO-seg head branches of one feed's outputs (the outputs themselves without a layout)."""
-    if layout is None:
-        return out
-    n0, n1, nc, nm = layout
-    o0 = out[n0]
-    return {f"{n0}[box]": o0[:, :4], f"{n0}[cls]": o0[:, 4:4 + nc], f"{n0}[mask_coef]": o0[:, 4 + nc:],
-            f"{n1}[proto]": out[n1]}
-
-
-def _box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    lt = np.maximum(a[:, None, :2], b[None, :, :2])
-    rb = np.minimum(a[:, None, 2:], b[None, :, 2:])
-    inter = np.clip(rb - lt, 0, None).prod(2)
-    area = lambda x: np.clip(x[:, 2:] - x[:, :2], 0, None).prod(1)  # noqa: E731
-    union = area(a)[:, None] + area(b)[None, :] - inter
-    return np.where(union > 0, inter / np.where(union > 0, union, 1), 0.0)
-
-
-class _Detections:
-    """Both models' outputs through YOLO-seg post-processing; detections matched per image
-    greedily by box IoU (>= MATCH_IOU, same class)."""
-
-    def __init__(self, layout, input_hw: tuple[int, int], proto_hw, anchors: int,
-                 conf: float = 0.25, iou: float = 0.7):
-        from lsc.tasks.yoloseg.postprocess import YoloSegPostprocessor
-
-        self.layout = layout
-        n0, n1, nc, nm = layout
-        self.post = YoloSegPostprocessor(input_hw, nc, nm, proto_hw=tuple(proto_hw), num_anchors=anchors,
-                                         conf_thres=conf, iou_thres=iou)
-        self.conf, self.iou = conf, iou
-        self.images = self.n_ref = self.n_new = self.matched = 0
-        self.box_ious: list[float] = []
-        self.mask_ious: list[float] = []
-
-    def add(self, ref: dict[str, np.ndarray], new: dict[str, np.ndarray]) -> None:
-        n0, n1 = self.layout[:2]
-        dr = self.post(ref[n0], ref[n1]).copy()
-        dc = self.post(new[n0], new[n1]).copy()
-        self.images += 1
-        self.n_ref += len(dr)
-        self.n_new += len(dc)
-        if not len(dr) or not len(dc):
-            return
-        ious = _box_iou(dr.boxes, dc.boxes)
-        ious[dr.classes[:, None] != dc.classes[None, :]] = 0.0
-        used_r, used_c = set(), set()
-        for flat in np.argsort(-ious, axis=None, kind="stable"):
-            i, j = divmod(int(flat), ious.shape[1])
-            if ious[i, j] < MATCH_IOU:
-                break
-            if i in used_r or j in used_c:
-                continue
-            used_r.add(i)
-            used_c.add(j)
-            self.box_ious.append(float(ious[i, j]))
-            a, b = dr.masks[i], dc.masks[j]
-            union = np.logical_or(a, b).sum()
-            self.mask_ious.append(float(np.logical_and(a, b).sum() / union) if union else 1.0)
-        self.matched += len(used_r)
-
-    def result(self) -> dict[str, Any]:
-        total = self.n_ref + self.n_new
-        return {"images": self.images, "conf_thres": self.conf, "iou_thres": self.iou,
-                "match_iou": MATCH_IOU, "detections_original": self.n_ref,
-                "detections_replaced": self.n_new, "matched": self.matched,
-                "agreement_f1": 2 * self.matched / total if total else None,   # None: no detections
-                "mean_box_iou": float(np.mean(self.box_ious)) if self.box_ious else None,
-                "mean_mask_iou": float(np.mean(self.mask_ious)) if self.mask_ious else None}
 
 
 # ---------------------------------------------------------------------------------------
@@ -638,11 +531,6 @@ def _partition_summary(model: onnx.ModelProto, oracle, watch: set[str]) -> dict[
 
 # ---------------------------------------------------------------------------------------
 # The pass
-
-
-def _min_cosine(fid: dict[str, dict[str, float]]) -> tuple[str, float]:
-    k = min(fid, key=lambda n: fid[n]["cosine"])
-    return k, float(fid[k]["cosine"])
 
 
 def _split(ctx: PassContext, model: onnx.ModelProto, n: int | None) -> st.FeedSplit:
@@ -724,7 +612,7 @@ class AttentionToProjection(Pass):
         for label, feeds in sets.items():
             if not feeds:
                 continue
-            outs, br = _Agreement(), _Agreement()
+            outs, br = fd.Agreement(), fd.Agreement()
             errs = {b.output: _BlockError() for b in blocks}
             dets = None
             for i, feed in enumerate(feeds):
@@ -732,19 +620,20 @@ class AttentionToProjection(Pass):
                 new = new_sess(feed)
                 ref_o = {k: ref[k] for k in ref_sess.outputs}
                 new_o = {k: new[k] for k in ref_sess.outputs}
+                hw = tuple(int(d) for d in next(iter(feed.values())).shape[2:4])
                 if layout is None:
-                    layout = yoloseg_layout(ref_o) or False
+                    layout = fd.yolo_layout(ref_o, hw) or False
                 for k in ref_o:
                     outs.add(k, ref_o[k], new_o[k])
-                rb, nb = branches(ref_o, layout or None), branches(new_o, layout or None)
+                rb, nb = fd.branches(ref_o, layout or None), fd.branches(new_o, layout or None)
                 for k in rb:
                     br.add(k, rb[k], nb[k])
                 for b in blocks:
                     errs[b.output].add(ref[b.output], new[b.output])
                 if layout and label == decided_on:     # the task figure on the deciding feeds only
                     if dets is None:
-                        hw = tuple(int(d) for d in next(iter(feed.values())).shape[2:4])
-                        dets = _Detections(layout, hw, ref_o[layout[1]].shape[2:], ref_o[layout[0]].shape[2])
+                        proto_hw = ref_o[layout.proto].shape[2:] if layout.proto else None
+                        dets = fd.DetectionAgreement(layout, hw, proto_hw, ref_o[layout.output0].shape[2])
                     dets.add(ref_o, new_o)
             fidelity[label] = {k: {m: v[m] for m in ("cosine", "rel_l2")} for k, v in outs.result().items()}
             branch[label] = br.result()
@@ -752,7 +641,7 @@ class AttentionToProjection(Pass):
                 b.report.setdefault("in_context", {})[label] = errs[b.output].result()
             if dets is not None:
                 task[label] = dets.result()
-        worst, cos = _min_cosine(branch[decided_on])
+        worst, cos = fd.min_cosine(branch[decided_on])
         watch = {n.name for b in blocks for n in b.removed} | set(new_nodes)
         part: dict[str, Any] = {"oracle": oracle_desc}
         on_dpu = True

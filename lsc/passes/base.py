@@ -395,6 +395,8 @@ def _summary_line(r: PassRecord) -> str:
         worst = min(r.fidelity.items(), key=lambda kv: kv[1]["cosine"])
         line += (f"  fidelity: min cosine {worst[1]['cosine']:.6f} ({worst[0]}), "
                  f"max rel-L2 {max(v['rel_l2'] for v in r.fidelity.values()):.4g}")
+    if r.stats.get("fidelity_line"):      # a pass's own figure (e.g. per head branch)
+        line += f"\n    {r.stats['fidelity_line']}"
     return line
 
 

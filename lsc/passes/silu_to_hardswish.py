@@ -64,11 +64,32 @@ N held-out feeds once; each candidate (plain, compensated) runs once on both set
 the pass and its check, where 9N ran before (docs/calibration.md, "Compile cost"). The
 manager's check then finds the kept candidate in ``ctx.forwards`` and runs nothing.
 
+Fidelity where it matters (``lsc.passes.fidelity``). On YOLOv8 outputs (segmentation or
+detection) every candidate (plain, compensated, reconstructed) is also measured per head
+branch (box / cls / mask_coef / proto rows and outputs: cosine, rel. L2, R²) and at the task
+level (detection agreement F1 with the original model: conf 0.25, NMS IoU 0.7, matched at
+IoU ≥ 0.5 with the same class), on the held-out feeds (the fitting ones when there are
+none): ``stats['branch_fidelity']`` and ``stats['task']`` per candidate, one line in the
+pass's report line (``stats['fidelity_line']``). A whole-output cosine hides the damage:
+the box rows, in pixels, dominate ``output0``'s norm.
+
+Block-wise reconstruction (``ctx.options['silu_reconstruct']``: ``auto`` (default), ``on``,
+``off``; ``lsc compile --silu-reconstruct``). ``lsc.passes.silu_reconstruct`` refits the
+convs around the rewritten activations so the model matches the original one (the
+teacher), label-free, on the fitting feeds; it starts from the candidate kept above. The
+selective update (``improves``) keeps the refit model only if, on the held-out feeds, it
+lowers the mean branch rel. L2 without lowering the smallest branch cosine. ``auto`` runs it when the kept candidate has YOLO head outputs and its smallest branch
+cosine is below ``silu_reconstruct_min_cosine`` (``DEFAULT_MIN_COSINE``) or its detection F1
+below ``silu_reconstruct_min_f1`` (``DEFAULT_MIN_F1``), with a fidelity source;
+``stats['reconstruction']`` records the decision, the threshold, per conv the held-back
+error before / after, the convs changed and the seconds.
+
 Preconditions: default-domain opset ≥ 14; graph in topological order (ONNX requires it).
 """
 
 from __future__ import annotations
 
+import time
 from collections import defaultdict
 from typing import Any
 
@@ -80,12 +101,22 @@ from lsc.errors import LscInputError
 from lsc.ir.graph import attr, remove_unused_initializers, value_shapes
 from lsc.ir.ort import make_session, with_outputs
 from lsc.passes import activation_stats as st
+from lsc.passes import fidelity as fd
 from lsc.passes.base import (GraphView, Pass, PassContext, PassResult, RewriteRule, RuleSetPass,
-                             infer_shapes, register)
+                             infer_shapes, output_fidelity, register)
+from lsc.passes.forwards import fingerprint
+from lsc.passes.silu_reconstruct import ReconConfig, reconstruct
 
 SWISH_OPS = {"Swish", "SiLU", "Silu"}
 TRANSPARENT = {"MaxPool", "Resize", "Add", "Identity"}
+# ops through which a positive per-channel scale passes unchanged (f(s·x) = s·f(x)); Add is
+# not one (its other operand is not scaled)
+SCALE_TRANSPARENT = {"MaxPool", "Resize", "Identity"}
 MODES = ("batch", "sequential", "auto")
+RECON_MODES = ("auto", "on", "off")
+MIN_COSINE_KEY, MIN_F1_KEY = "silu_reconstruct_min_cosine", "silu_reconstruct_min_f1"
+DEFAULT_MIN_COSINE = 0.999   # auto reconstructs below this smallest head-branch cosine ...
+DEFAULT_MIN_F1 = 0.98        # ... or below this detection agreement F1 (docs/passes.md)
 
 
 def silu(x: np.ndarray) -> np.ndarray:
@@ -197,10 +228,13 @@ class _Rules(RuleSetPass):
 Segments = list[tuple[int, int, int]]  # (source channel, tensor channel, count)
 
 
-def shift_sinks(view: GraphView, tensor: str, channels: int,
-                shapes: dict[str, tuple]) -> tuple[list[tuple[onnx.NodeProto, Segments]], str | None]:
+def shift_sinks(view: GraphView, tensor: str, channels: int, shapes: dict[str, tuple],
+                transparent: set[str] = TRANSPARENT
+                ) -> tuple[list[tuple[onnx.NodeProto, Segments]], str | None]:
     """Conv nodes (and channel maps) that a per-channel shift of ``tensor`` reaches, or a
-    reason why the shift cannot be folded into Conv biases."""
+    reason why the shift cannot be folded into Conv biases (``transparent``: the ops a
+    change passes through besides Concat / Split on axis 1 and unpadded AveragePool;
+    ``SCALE_TRANSPARENT`` for a per-channel scale)."""
     sinks: list[tuple[onnx.NodeProto, Segments]] = []
     stack: list[tuple[str, Segments]] = [(tensor, [(0, 0, channels)])]
     steps = 0
@@ -228,7 +262,7 @@ def shift_sinks(view: GraphView, tensor: str, channels: int,
                 if len(user.input) > 2 and user.input[2] and view.const(user.input[2]) is None:
                     return [], f"Conv {user.name!r} has a non-constant bias"
                 sinks.append((user, segs))
-            elif op in TRANSPARENT or (op == "AveragePool" and not any(attr(user, "pads", [0]))
+            elif op in transparent or (op == "AveragePool" and not any(attr(user, "pads", [0]))
                                        and attr(user, "auto_pad", b"NOTSET") in (b"NOTSET", b"VALID")):
                 if op == "Resize" and slots != [0]:
                     return [], f"{name!r} is a Resize parameter"
@@ -350,6 +384,13 @@ class SiluToHardSwish(Pass):
     description = "SiLU/Swish → HardSwish, mean shift folded into the following Conv biases"
     preserves_semantics = False
     legalizing = True
+    options = {
+        "silu_compensation_mode": "mean-shift measurement: batch (default), sequential or auto",
+        "silu_reconstruct": "block-wise reconstruction: auto (default: below the threshold), on, off",
+        MIN_COSINE_KEY: f"auto reconstructs below this smallest head-branch cosine (default {DEFAULT_MIN_COSINE})",
+        MIN_F1_KEY: f"... or below this detection agreement F1 (default {DEFAULT_MIN_F1})",
+        **{f"silu_reconstruct_{k}": f"reconstruction setting (default {getattr(ReconConfig(), k)})"
+           for k in ("positions", "held_every", "rho", "gn_iters", "cg_iters", "min_gain", "seed")}}
 
     def requires(self, model):
         if st.default_opset(model) < 14:
@@ -360,6 +401,9 @@ class SiluToHardSwish(Pass):
         mode = ctx.options.get("silu_compensation_mode", "batch")
         if mode not in MODES:
             raise LscInputError(f"silu_compensation_mode {mode!r}: expected one of {MODES}")
+        recon = ctx.options.get("silu_reconstruct", "auto")
+        if recon not in RECON_MODES:
+            raise LscInputError(f"silu_reconstruct {recon!r}: expected one of {RECON_MODES}")
         created: list[str] = []
         rewritten = _Rules(created).run(st.copy_model(model), ctx)
         stats: dict[str, Any] = dict(rewritten.stats)
@@ -370,7 +414,7 @@ class SiluToHardSwish(Pass):
         plain = infer_shapes(rewritten.model)
         rewritten.model = None          # the pre-inference copy is not held through the fit
         want = ctx.options.get("silu_compensation", ctx.fidelity_source is not None)
-        if not want and ctx.fidelity_source is None:
+        if not want and ctx.fidelity_source is None and recon != "on":
             stats.update(compensation="off", compensated_convs=0)
             return PassResult(plain, rewritten.changes, stats)
         split = st.fit_and_holdout(ctx, model)
@@ -379,22 +423,25 @@ class SiluToHardSwish(Pass):
         # every forward goes through ctx.forwards: the batch fit's tapped reference run also
         # gives the reference outputs, and the manager's check finds the kept model's there
         ref = st.Reference(model, split, ctx.forwards)
+        outs = _Outputs(ref, model, split)
         fits: dict[str, tuple[onnx.ModelProto, dict[str, Any]]] = {}
         for m in (("batch", "sequential") if mode == "auto" else (mode,)) if want else ():
             fits[m] = compensate(model, plain, created, split.fit, m, outputs_to=ref)
             if not fits[m][1]["compensated_convs"]:
                 break
-        fid_plain = ref.fidelity(plain)
+        fid_plain = outs.fidelity(plain)
         stats["fidelity_uncompensated"] = fid_plain
         if not want:
             stats.update(compensation="off", compensated_convs=0)
-            return PassResult(plain, rewritten.changes, stats)
+            return self._finish(model, plain, plain, created, split, outs, stats, ctx,
+                                rewritten.changes, recon)
         tried: dict[str, tuple[onnx.ModelProto, dict[str, Any], dict[str, Any]]] = {}
         for m, (comp, info) in fits.items():
             if not info["compensated_convs"]:
                 stats.update(info, compensation="not applicable")
-                return PassResult(plain, rewritten.changes, stats)
-            tried[m] = (comp, info, ref.fidelity(comp))
+                return self._finish(model, plain, plain, created, split, outs, stats, ctx,
+                                    rewritten.changes, recon)
+            tried[m] = (comp, info, outs.fidelity(comp))
         best = min(tried, key=lambda k: st.mean_rel_l2(tried[k][2]["fit"]))
         comp, info, fid_comp = tried[best]
         stats.update(info)
@@ -408,7 +455,193 @@ class SiluToHardSwish(Pass):
             stats["compensable_convs"] = stats["compensated_convs"]
             stats["compensable_activations"] = stats["compensated_activations"]
             stats["compensated_convs"] = stats["compensated_activations"] = 0
-        return PassResult(comp if better else plain, rewritten.changes, stats)
+        return self._finish(model, plain, comp if better else plain, created, split, outs, stats,
+                            ctx, rewritten.changes, recon, comp if better else None)
+
+    def _finish(self, model, plain, kept, created, split, outs, stats, ctx, changes, recon,
+                comp=None) -> PassResult:
+        """Branch and task fidelity of the candidates; the reconstruction when asked or when
+        that fidelity is below the threshold (``auto``); the kept model."""
+        stages = {"plain": plain} if comp is None else {"plain": plain, "compensated": comp}
+        report = {k: outs.branch_report(m) for k, m in stages.items()}
+        current = "compensated" if kept is comp and comp is not None else "plain"
+        low, why = below_threshold(report[current], ctx.options)
+        yolo = report[current]["layout"] is not None
+        run_it = recon == "on" or (recon == "auto" and low and yolo and ctx.fidelity_source is not None)
+        rec: dict[str, Any] = {"mode": recon, "measured_on": outs.decided_on,
+                               "threshold": {"min_branch_cosine": _option(ctx.options, MIN_COSINE_KEY,
+                                                                          DEFAULT_MIN_COSINE),
+                                             "min_task_f1": _option(ctx.options, MIN_F1_KEY, DEFAULT_MIN_F1)},
+                               "below_threshold": low, "why": why,
+                               "yolo_head": report[current]["layout"]}
+        if run_it:
+            t0 = time.perf_counter()
+            new, info = reconstruct(model, kept, created, split.fit, recon_config(ctx.options),
+                                    scale_sinks(kept, created))
+            rec.update(info)
+            if info["convs_changed"]:
+                stages["reconstructed"] = new
+                report["reconstructed"] = outs.branch_report(new)
+                gain, why_not = improves(report["reconstructed"], report[current])
+                rec["kept"] = gain
+                rec["decision"] = (f"kept: {why_not} on the {outs.decided_on} feeds" if gain
+                                   else f"rejected: {why_not} on the {outs.decided_on} feeds")
+                if gain:
+                    kept, current = new, "reconstructed"
+                    stats["fidelity_reconstructed"] = outs.fidelity(new)
+            else:
+                rec.update(kept=False, decision="no conv improved on its held-back positions")
+            rec["seconds"] = round(time.perf_counter() - t0, 3)
+        else:
+            rec["decision"] = ("off" if recon == "off" else
+                               "skipped: no fidelity source" if ctx.fidelity_source is None else
+                               "skipped: no YOLO head outputs (auto reconstructs YOLO models only)"
+                               if not yolo else "skipped: fidelity at or above the threshold")
+        stats["branch_fidelity"] = {k: v["branches"] for k, v in report.items()}
+        stats["task"] = {k: v["task"] for k, v in report.items()}
+        stats["reconstruction"] = rec
+        stats["kept_model"] = current
+        stats["fidelity_line"] = summary_line(report, current, outs.decided_on)
+        return PassResult(kept, changes, stats)
+
+
+# ---------------------------------------------------------------------------------------
+# Fidelity per head branch and task, and the reconstruction's threshold
+
+
+class _Outputs:
+    """Per candidate, one run on the fitting feeds (through the context's cache, which the
+    manager's check then finds) and one on the held-out feeds; what is kept is the
+    per-output fidelity (as ``Reference.fidelity``) and the per-branch / task figures
+    (``lsc.passes.fidelity``) on the deciding feeds, not the outputs themselves."""
+
+    def __init__(self, ref: st.Reference, model: onnx.ModelProto, split: st.FeedSplit):
+        self.ref = ref
+        self.counts = {"fit": len(split.fit), "holdout": len(split.holdout)}
+        self.decided_on = "holdout" if split.holdout else "fit"
+        self.shapes = {o.name: tuple(d.dim_value if d.HasField("dim_value") else -1
+                                     for d in o.type.tensor_type.shape.dim) for o in model.graph.output}
+        first = split.fit[0] if split.fit else {}
+        four = [v.shape for v in first.values() if getattr(v, "ndim", 0) == 4]
+        self.input_hw = (int(four[0][2]), int(four[0][3])) if four else None
+        self._memo: dict[str, tuple[dict, dict]] = {}
+
+    def _measure(self, m: onnx.ModelProto) -> tuple[dict, dict]:
+        fp = fingerprint(m)
+        if fp not in self._memo:
+            fid, report = {}, None
+            for which, ref in self.ref.outputs.items():
+                pooled = self.ref.run(m, which, fp)
+                fid[which] = output_fidelity(ref, pooled)
+                if which == self.decided_on:
+                    report = self._branches(ref, pooled, self.counts[which])
+                del pooled
+            self._memo[fp] = (fid, report)
+        return self._memo[fp]
+
+    def _branches(self, ref, pooled, n: int) -> dict[str, Any]:
+        refs, news = fd.per_feed(ref, self.shapes, n), fd.per_feed(pooled, self.shapes, n)
+        if refs is None or news is None:
+            return {"layout": None, "branches": {}, "task": "outputs without static shapes"}
+        return fd.compare(refs, news, self.input_hw)
+
+    def fidelity(self, m: onnx.ModelProto) -> dict[str, dict[str, dict[str, float]]]:
+        return self._measure(m)[0]
+
+    def branch_report(self, m: onnx.ModelProto) -> dict[str, Any]:
+        return self._measure(m)[1]
+
+
+def scale_sinks(model: onnx.ModelProto, acts: list[str]) -> dict[str, list[tuple[str, Segments]]]:
+    """Per activation whose every path reaches Conv data inputs through scale-transparent
+    ops only: (conv name, channel segments) of those convs, where the reconstruction may
+    divide out a per-channel output scale of the activation exactly."""
+    view = GraphView(model)
+    shapes = value_shapes(model)
+    out: dict[str, list[tuple[str, Segments]]] = {}
+    for a in acts:
+        shape = shapes.get(a)
+        if shape is None or len(shape) != 4 or not isinstance(shape[1], int):
+            continue
+        sinks, reason = shift_sinks(view, a, shape[1], shapes, SCALE_TRANSPARENT)
+        if reason is None and sinks:
+            out[a] = [(conv.name, segs) for conv, segs in sinks]
+    return out
+
+
+def recon_config(options: dict) -> ReconConfig:
+    """The reconstruction's settings from ``silu_reconstruct_<field>`` options (defaults:
+    ``ReconConfig``)."""
+    base = ReconConfig()
+    kw = {}
+    for name in ("positions", "held_every", "rho", "gn_iters", "cg_iters", "min_gain", "seed"):
+        key = f"silu_reconstruct_{name}"
+        if key in options:
+            kind = type(getattr(base, name))
+            try:
+                kw[name] = kind(options[key])
+            except (TypeError, ValueError):
+                raise LscInputError(f"{key} {options[key]!r}: expected a {kind.__name__}")
+    return ReconConfig(**{**{k: getattr(base, k) for k in base.__dataclass_fields__}, **kw})
+
+
+def _option(options: dict, key: str, default: float) -> float:
+    v = options.get(key, default)
+    try:
+        return float(v)
+    except (TypeError, ValueError):
+        raise LscInputError(f"{key} {v!r}: expected a number")
+
+
+def _f1(report: dict[str, Any]) -> float | None:
+    task = report.get("task")
+    return task.get("agreement_f1") if isinstance(task, dict) else None
+
+
+def below_threshold(report: dict[str, Any], options: dict) -> tuple[bool, str]:
+    """Whether a candidate's figures are below the reconstruction threshold, and why."""
+    min_cos = _option(options, MIN_COSINE_KEY, DEFAULT_MIN_COSINE)
+    min_f1 = _option(options, MIN_F1_KEY, DEFAULT_MIN_F1)
+    why = []
+    if report["branches"]:
+        key, cos = fd.min_cosine(report["branches"])
+        if cos < min_cos:
+            why.append(f"min branch cosine {cos:.6f} ({key}) < {min_cos:g}")
+    f1 = _f1(report)
+    if f1 is not None and f1 < min_f1:
+        why.append(f"detection agreement F1 {f1:.4f} < {min_f1:g}")
+    return bool(why), "; ".join(why) or "at or above the threshold"
+
+
+def _score(report: dict[str, Any]) -> float:
+    """Mean relative L2 over the head branches: lower is better."""
+    return float(np.mean([v["rel_l2"] for v in report["branches"].values()])) if report["branches"] \
+        else float("inf")
+
+
+def improves(new: dict[str, Any], cur: dict[str, Any]) -> tuple[bool, str]:
+    """The selective update: ``new`` replaces ``cur`` only if it lowers the mean branch
+    rel-L2 without lowering the smallest branch cosine. (The detection F1 is reported, not
+    ruled on: over the few held-out feeds of a compile it moves by one or two detections;
+    docs/passes.md.)"""
+    if not _score(new) < _score(cur):
+        return False, "no lower mean branch rel-L2"
+    if fd.min_cosine(new["branches"])[1] < fd.min_cosine(cur["branches"])[1]:
+        return False, "lower min branch cosine"
+    return True, "lower mean branch rel-L2, min branch cosine not lower"
+
+
+def summary_line(report: dict[str, dict[str, Any]], kept: str, which: str) -> str:
+    """One line: per candidate, the smallest branch cosine and the detection F1."""
+    parts = []
+    for name, r in report.items():
+        if not r["branches"]:
+            continue
+        key, cos = fd.min_cosine(r["branches"])
+        f1 = _f1(r)
+        parts.append(f"{name}{' (kept)' if name == kept else ''}: min branch cosine {cos:.4f} "
+                     f"({key})" + (f", detection F1 {f1:.3f}" if f1 is not None else ""))
+    return f"{which} feeds: " + "; ".join(parts) if parts else ""
 
 
 def compensate(reference: onnx.ModelProto, plain: onnx.ModelProto, acts: list[str],

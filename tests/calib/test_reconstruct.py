@@ -14,6 +14,7 @@ from lsc.calib import reconstruct as rc
 from lsc.calib.quantize import QuantConfig, _runner, _with_node_keys, quantize
 from lsc.calib.sources import ArraySource
 from lsc.compiler.config import CompileOptions
+from lsc.ir.blas import openblas
 from lsc.errors import LscInputError
 from tests.calib.nets import dpu_nodes, mixed_net, textured
 from tests.calib.test_bias_eq import _held_out_error
@@ -239,7 +240,7 @@ def test_a_stage_whose_end_to_end_error_rises_keeps_nearest_rounding():
 
 
 def test_gradient_steps_run_on_one_blas_thread_and_restore_it(monkeypatch):
-    blas = rc._openblas()
+    blas = openblas()
     if blas is None:
         pytest.skip("numpy's BLAS is not an OpenBLAS found in /proc/self/maps")
     get, put = blas

@@ -27,15 +27,21 @@ MAP50_FLOOR = 0.88
 LARGE_MAP50_95_FLOOR = 0.75     # instances of >= 256 px (lsc.compiler.evaluate.AREA_RANGES)
 
 
-@pytest.fixture(scope="module")
-def scored():
-    sess = make_session(str(MODEL), threads=1)
+def score_onnx(path: Path, frames: int = FRAMES, imgsz: int = IMGSZ) -> dict:
+    """lsc eval's mask metrics of the ONNX model ``path`` on the first ``frames`` lunar test
+    frames, run in ORT (also used by test_silu_trained_model.py)."""
+    sess = make_session(str(path), threads=1)
     name = sess.get_inputs()[0].name
-    images, gts, _, _ = lunar_test_split(FRAMES, (IMGSZ, IMGSZ), data_seed=0)
+    images, gts, _, _ = lunar_test_split(frames, (imgsz, imgsz), data_seed=0)
     scorer = _Scorer(name, ("output0", "output1"), images, gts, keep=0)
     outs = [o.name for o in sess.get_outputs()]
     metrics, _ = scorer.score(lambda feed: dict(zip(outs, sess.run(None, feed))))
     return metrics
+
+
+@pytest.fixture(scope="module")
+def scored():
+    return score_onnx(MODEL)
 
 
 def test_trained_model_contract():

@@ -40,7 +40,8 @@ def test_run_and_report(dirs, capsys, tmp_path):
     db = tmp_path / "c.db"
     s = json.loads(_ok(["inject", "run", out, "--db", db, "-n", "4", "--frames", "1", "--json"], capsys))
     assert s["done"] == s["planned"] == 4 * len(s["strata"])
-    assert {r["storage"] for r in s["storages"]} == {"INSTR", "PARAM", "IO", "WORK", "FMAP", "WGT", "BIAS", "IREG"}
+    assert {r["storage"] for r in s["storages"]} == {"INSTR", "PARAM", "IO", "WORK", "FMAP", "WGT", "BIAS", "IREG",
+                                                     "HOST_IN", "HOST_OUT"}     # no POST: no detection head
     w = s["whole_machine"]["uniform_rates"]
     assert set(w) == {"masked", "tolerable_sdc", "critical_sdc", "due"}
     text = _ok(["inject", "report", db, "--plot", tmp_path / "plots"], capsys)

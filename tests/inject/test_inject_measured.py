@@ -60,7 +60,7 @@ def test_blocks_pool_storages_by_live_exposure(campaign):
     want = sum(st["live_exposure_bit_s"] * st["rates"]["critical_sdc"]["p"] for st in banks) / w
     assert m.blocks["dpu_kernel.banks"].critical == pytest.approx(want, rel=1e-12)
     assert set(m.blocks) <= {"dpu_kernel.instr", "dpu_kernel.param", "dpu_kernel.workspace",
-                             "dpu_kernel.io", "dpu_kernel.banks"}
+                             "dpu_kernel.io", "dpu_kernel.banks", "dpu_runtime", "postproc"}   # + host storages
     assert all(o.n >= 30 for o in m.layers.values())
 
 
@@ -72,7 +72,9 @@ def test_criticality_uses_the_measured_severities(campaign):
     dpu = [b for b in meas["blocks"] if b["key"].startswith("dpu_kernel.")]
     assert dpu and all(b["severity_source"] == "measured" for b in dpu)
     host = [b for b in meas["blocks"] if not b["key"].startswith("dpu_kernel")]
-    assert all(b["severity_source"] == "default" for b in host)
+    m = measured_severity(summarize(db), str(db))      # host storages measure dpu_runtime (and postproc)
+    assert all(b["severity_source"] == ("measured" if b["key"] in m.blocks and b["allocation"] == "static"
+                                        else "default") for b in host)
     m = measured_severity(summarize(db), str(db))
     for b in dpu:
         if b["key"] in m.blocks and not m.layers:

@@ -35,6 +35,9 @@ def _feed(shape=(1, 3, 12, 12), seed=1):
 
 
 def _ctx(model=None, samples=4, **options):
+    # these tests are about the mean-shift compensation: the reconstruction
+    # (tests/passes/test_silu_reconstruct.py) stays off unless a test asks for it
+    options.setdefault("silu_reconstruct", "off")
     src = NormalImageSource(model) if model is not None else None
     return PassContext(fidelity_source=src, fidelity_samples=samples, options=options, debug=True)
 

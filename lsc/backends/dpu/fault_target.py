@@ -18,6 +18,13 @@ those bytes can reach an output:
   writes (``isa.operands``), over the layer's steps: a layer loads what it reads, so its
   bank content is dead before its first and after its last instruction.
 - IREG: the 32 fetched bytes of the instruction in flight, at every step.
+
+Host side (``FaultTarget.host_stages`` / ``host_values``): stage 0 "quantize" is the host work
+before the first DPU instruction (the graph inputs quantized into their IO entries), then,
+after the last DPU subgraph's END, "dequantize" (its exits read back as float32) and one
+"cpu:K" per CPU subgraph after it (ONNX Runtime). Host values are the graph inputs and the
+values made after the last DPU subgraph; values of CPU subgraphs between DPU subgraphs are
+not modelled (none in a binary whose CPU part is its decode tail).
 """
 
 from __future__ import annotations
@@ -29,8 +36,8 @@ from typing import Mapping
 import numpy as np
 import onnx
 
-from lsc.backends.base import (Detected, FaultLayer, FaultRun, FaultTarget, Flip, LiveIndex, LiveRange,
-                               TensorLoc, TensorSpec)
+from lsc.backends.base import (Detected, FaultLayer, FaultRun, FaultTarget, Flip, HostStage, HostValue,
+                               LiveIndex, LiveRange, TensorLoc, TensorSpec)
 from lsc.backends.dpu import container, hazards, isa
 from lsc.backends.dpu.simulator import (ARENA_STORAGES, BANK_STORAGES, BitFlip, DpuTrap, MachineState,
                                         Simulator, Storage)
@@ -84,6 +91,9 @@ class DpuFaultTarget(FaultTarget):
                             for sg in xm.subgraphs for la in sg.get("layers", []))
         self.live = tuple(self._live())
         self._index = LiveIndex(self.live)
+        self._dpu_k = [k for k, sg in enumerate(xm.subgraphs) if sg["device"] == "DPU"]
+        self._tail = [k for k, sg in enumerate(xm.subgraphs) if self._dpu_k and k > self._dpu_k[-1]]
+        self.host_stages, self.host_values = self._host_side()
         self._arch = None
         self._spans: dict[int, list] = {}
 
@@ -194,6 +204,51 @@ class DpuFaultTarget(FaultTarget):
         """The last step at which a flip of this byte can still matter (−1: never live)."""
         return self._index.last_live_step(storage, byte)
 
+    # ------------------------------------------------------------------ host side
+    def _host_side(self) -> tuple[tuple[HostStage, ...], tuple[HostValue, ...]]:
+        if not self._dpu_k:
+            return (), ()
+        stages = [HostStage("quantize", "before"), HostStage("dequantize", "after")]
+        stages += [HostStage(f"cpu:{k}", "after") for k in self._tail]
+        reads = lambda name: tuple(2 + i for i, k in enumerate(self._tail)  # noqa: E731
+                                   if name in self.xm.subgraphs[k]["inputs"])
+        outs = set(self.output_names)
+        made = [(e["name"], 1) for e in self.xm.subgraphs[self._dpu_k[-1]]["exits"]]
+        made += [(n, 2 + i) for i, k in enumerate(self._tail) for n in self.xm.subgraphs[k]["outputs"]]
+        values = [HostValue(t.name, -1, (0,) + reads(t.name), t.name in outs) for t in self.inputs]
+        values += [HostValue(n, w, tuple(r for r in reads(n) if r > w), n in outs) for n, w in made]
+        return tuple(stages), tuple(values)
+
+    def accelerator_span(self) -> tuple[int, int] | None:
+        if not self._dpu_k:
+            return None
+        last = self.xm.subgraphs[self._dpu_k[-1]]
+        end = next(i for i in range(last["instr_start"], last["instr_start"] + last["instr_count"])
+                   if self.xm.instrs[i].op == "END")
+        return self.xm.subgraphs[self._dpu_k[0]]["instr_start"], end
+
+    def enter(self, feeds: Mapping[str, np.ndarray], golden: object) -> MachineState | None:
+        g = self._state(golden)
+        st = self.execute(feeds, stop_at=g.step).state
+        later = {v.name for v in self.host_values if v.written < 0 and v.reads != (0,)}
+        host = tuple((n, v if n in later else dict(g.host).get(n, v)) for n, v in st.host)
+        st = dataclasses.replace(st, host=host)
+        return None if self.states_equal(st, g) else st
+
+    def host_tail(self, state: object, edit) -> dict[str, np.ndarray]:
+        st = self._state(state)
+        span = self.accelerator_span()
+        if span is None or st.step != span[1]:
+            raise LscInputError(f"host_tail needs the state at the last DPU END step {span and span[1]}")
+        env, _ = self.sim._restore(st)
+        edit(1, env)
+        self.sim._leave(self.xm.subgraphs[self._dpu_k[-1]], env)
+        for i, k in enumerate(self._tail):
+            edit(2 + i, env)
+            self.sim._cpu(k, self.xm.subgraphs[k], env)
+        edit(len(self.host_stages), env)
+        return {n: env[n] for n in self.output_names}
+
     # ------------------------------------------------------------------ execution
     def execute(self, feeds: Mapping[str, np.ndarray] | None = None, *, start: object | None = None,
                 faults=(), snapshot_at=(), stop_at: int | None = None,
@@ -208,6 +263,21 @@ class DpuFaultTarget(FaultTarget):
         except DpuTrap as exc:
             raise Detected(exc.step, exc.reason) from exc
         return FaultRun(res.outputs, res.steps, dict(res.snapshots), res.state, res.stopped)
+
+    def trace(self, feeds: Mapping[str, np.ndarray]) -> object | None:
+        """The golden run of ``feeds`` unit by unit (``lsc.backends.dpu.dataflow``)."""
+        flow = self.sim.dataflow()
+        return None if flow is None else flow.record(dict(feeds))
+
+    def run_traced(self, trace: object, faults=()) -> FaultRun | None:
+        flow = self.sim.dataflow()
+        if flow is None or trace is None:
+            return None
+        try:
+            r = flow.run(trace, tuple(self._bitflip(f) for f in faults))
+        except DpuTrap as exc:
+            raise Detected(exc.step, exc.reason) from exc
+        return None if r is None else FaultRun(r.outputs, r.steps, {}, None, r.converged)
 
     def _converged_check(self, golden: object, flips: tuple[BitFlip, ...], step: int):
         """A callable for ``Simulator.execute(checks=)``: whether the live machine equals

@@ -267,6 +267,17 @@ class Simulator:
         self.bank_arrays = tuple(np.zeros(n, np.uint8) for n in self.banks)
         self.scratch = kernels.Scratch(gemm)
         self._ops = [bind(ins, self.arena, *self.bank_arrays, self.scratch) for ins in xm.instrs]
+        self.static_dirty = False      # INSTR / PARAM may differ from the template (``execute`` ran)
+        self._dataflow: object = None
+
+    def dataflow(self):
+        """The program's ``lsc.backends.dpu.dataflow.Dataflow`` (built once), or None where
+        it has none (a unit reads bank bytes it did not write)."""
+        if self._dataflow is None:
+            from lsc.backends.dpu.dataflow import Dataflow
+
+            self._dataflow = Dataflow.build(self) or False
+        return self._dataflow or None
 
     # ---------------------------------------------------------------- tensor views
     def view(self, arena: np.ndarray, name: str) -> np.ndarray:
@@ -357,6 +368,7 @@ class Simulator:
         faults = tuple(faults)
         for f in faults:
             self.check_flip(f)
+        self.static_dirty = True
         snaps = {int(s) for s in snapshot_at}
         checks = dict(checks or {})
         if any(s not in self.subgraph_of for s in (*snaps, *checks)):

@@ -22,7 +22,10 @@ Recipe (defaults; examples/train_lunar/README.md gives the reasons):
   re-spanned; past the limit mid-epoch the run stops at the next batch. The limit counts
   this invocation's wall time only (validation and export come after it). ``resume``
   continues from ``last.pt`` at the epoch after the last one saved, with the cosine
-  schedule spanning ``epochs`` of the new config.
+  schedule spanning ``epochs`` of the new config. ``init_weights`` (a checkpoint of this
+  loop) or ``init_onnx`` (an ``export_onnx`` file of the same layout, initializers by name;
+  ``init_onnx.py``) warm-start the weights with a fresh optimizer, EMA and schedule; the
+  activation is the config's, so a HardSwish-trained model can start a SiLU fine-tune.
 
 Determinism: ``torch.manual_seed(seed)``, ``torch.use_deterministic_algorithms(True,
 warn_only=True)``, ``torch.set_num_threads(threads)``; shuffling and augmentation are
@@ -58,6 +61,7 @@ from lsc.models.export import YOLO_OUTPUTS, export_onnx
 from lsc.models.training.data import LunarScenes, TrainSet, YoloSegFolder, check_imgsz, collate
 from lsc.models.training.ema import ModelEMA
 from lsc.models.training.evaluate import evaluate_model, evaluate_onnx
+from lsc.models.training.init_onnx import read_initializers, state_dict_from_initializers
 from lsc.models.training.loss import SegLoss
 from lsc.models.training.outputs import raw_outputs
 from lsc.models.yolov8_seg import YOLOv8Seg, build_yolov8_seg
@@ -103,6 +107,7 @@ class TrainConfig:
     time_limit_min: float | None = None
     export: bool = True
     init_weights: str | None = None
+    init_onnx: str | None = None
 
     def check(self) -> "TrainConfig":
         check_imgsz(self.imgsz)
@@ -118,6 +123,8 @@ class TrainConfig:
             raise LscInputError(f"need lr0 > 0 and 0 < lrf <= 1, got {self.lr0}, {self.lrf}")
         if self.time_limit_min is not None and self.time_limit_min <= 0:
             raise LscInputError(f"time_limit_min must be > 0, got {self.time_limit_min}")
+        if self.init_weights and self.init_onnx:
+            raise LscInputError("give --init-weights or --init-onnx, not both")
         return self
 
     @staticmethod
@@ -261,6 +268,7 @@ def _train(cfg: TrainConfig, log: Callable[[str], None], progress: Progress = OF
     # read a warm-start checkpoint before anything is written: a bad one leaves no run folder
     init_ck = (_load_checkpoint(Path(cfg.init_weights), "--init-weights")
                if cfg.init_weights and not cfg.resume else None)
+    init_arrays = read_initializers(cfg.init_onnx) if cfg.init_onnx and not cfg.resume else None
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
 
@@ -298,6 +306,13 @@ def _train(cfg: TrainConfig, log: Callable[[str], None], progress: Progress = OF
             raise LscInputError(f"--init-weights: {src} does not match this model: {str(e).splitlines()[0]}")
         ema.ema.load_state_dict(state)
         log(f"initialized weights from {src}")
+    elif init_arrays is not None:
+        # Warm start from an exported ONNX (its initializers by name); the activation is
+        # the config's, so HardSwish-trained weights can start a SiLU fine-tune.
+        state = state_dict_from_initializers(init_arrays, model, cfg.init_onnx)
+        model.load_state_dict(state)
+        ema.ema.load_state_dict(state)
+        log(f"initialized weights from {cfg.init_onnx} (act {cfg.act})")
     log(f"train {n} images, val {len(val_src)}, {nb} batches/epoch of {cfg.batch}, imgsz {cfg.imgsz}, "
         f"{sum(p.numel() for p in model.parameters())} params")
 

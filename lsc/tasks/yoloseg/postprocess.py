@@ -31,6 +31,8 @@ C-contiguous inputs of the declared shapes allocates no array memory after the f
 
 from __future__ import annotations
 
+from typing import Callable
+
 import numpy as np
 
 from lsc.errors import LscInputError
@@ -58,6 +60,10 @@ def _gather_rows(pred: np.ndarray, first: int, count: int, cols: np.ndarray, out
         np.take(pred[first + r], cols, out=out[r], mode="clip")
 
 
+def _no_stage(j: int) -> None:
+    """The default stage hook of ``YoloSegPostprocessor.__call__``: nothing."""
+
+
 class YoloSegPostprocessor:
     """Deterministic, allocation-free-after-warm-up YOLOv8-seg post-processing for batch 1.
 
@@ -67,6 +73,9 @@ class YoloSegPostprocessor:
     strategy up to ``nms_matrix_limit`` candidates (``nms.GreedyNMS``). Memory held:
     ``max_det * H * W`` bytes of masks plus O(A + max_candidates * nc) and O(nms_matrix_limit**2) scratch.
     """
+
+    #: the stages of ``__call__`` in order; its ``at(j)`` hook runs before stage j
+    STAGES = ("rank", "decode", "nms", "gather", "masks")
 
     @classmethod
     def for_outputs(cls, output0_shape, output1_shape, input_hw: tuple[int, int],
@@ -221,17 +230,25 @@ class YoloSegPostprocessor:
             np.copyto(gT, g.T)
             np.argmax(gT, axis=1, out=cls)
 
-    def __call__(self, output0, output1) -> Detections:
-        """Detections for one frame: views into this object's buffers (see ``Detections.copy``)."""
+    def __call__(self, output0, output1, at: Callable[[int], None] | None = None) -> Detections:
+        """Detections for one frame: views into this object's buffers (see ``Detections.copy``).
+
+        ``at(j)``, where given, is called before stage j of ``STAGES`` (fault injection flips a
+        live buffer there); it is the same computation with or without it."""
+        at = at or _no_stage
         pred, protos = self._check(output0, output1)
         nc, nm = self.num_classes, self.num_masks
+        at(0)
         m = self._rank(pred[4 : 4 + nc])
         if m == 0:
             return self._empty()
+        at(1)
         self._decode(pred, m)
         x1, y1, x2, y2, area, score, _ = self._cand[:, :m]
+        at(2)
         with np.errstate(divide="ignore", invalid="ignore"):
             k = self._nms.run(x1, y1, x2, y2, area, self._cand_cls, m)
+        at(3)
         keep = self._nms.keep[:k]
         cols = self._cols
         for c in range(4):
@@ -248,5 +265,6 @@ class YoloSegPostprocessor:
         _gather_rows(pred, 4 + nc, nm, anchors, gcoef)
         coef = self._coef[:k]
         np.copyto(coef, gcoef.T)
+        at(4)
         masks = self._masks.run(protos, coef, boxes, k)
         return Detections(boxes, scores, classes, masks)
