@@ -78,7 +78,8 @@ Block-wise reconstruction (``ctx.options['silu_reconstruct']``: ``auto`` (defaul
 convs around the rewritten activations so the model matches the original one (the
 teacher), label-free, on the fitting feeds; it starts from the candidate kept above. The
 selective update (``improves``) keeps the refit model only if, on the held-out feeds, it
-lowers the mean branch rel. L2 without lowering the smallest branch cosine. ``auto`` runs it when the kept candidate has YOLO head outputs and its smallest branch
+lowers the mean branch rel. L2 without lowering the smallest branch cosine or losing more
+than ``F1_DROP_LIMIT`` of detection F1. ``auto`` runs it when the kept candidate has YOLO head outputs and its smallest branch
 cosine is below ``silu_reconstruct_min_cosine`` (``DEFAULT_MIN_COSINE``) or its detection F1
 below ``silu_reconstruct_min_f1`` (``DEFAULT_MIN_F1``), with a fidelity source;
 ``stats['reconstruction']`` records the decision, the threshold, per conv the held-back
@@ -115,6 +116,11 @@ SCALE_TRANSPARENT = {"MaxPool", "Resize", "Identity"}
 MODES = ("batch", "sequential", "auto")
 RECON_MODES = ("auto", "on", "off")
 MIN_COSINE_KEY, MIN_F1_KEY = "silu_reconstruct_min_cosine", "silu_reconstruct_min_f1"
+#: the selective update rejects a reconstruction whose held-out detection F1 falls by more
+#: than this (absolute): beyond the one or two detections of noise over a compile's few
+#: held-out feeds (measured: DocLayNet's kept refit read -0.038 there and gained +0.055 on 18
+#: independent views; an untrained model's refit read -0.27)
+F1_DROP_LIMIT = 0.1
 DEFAULT_MIN_COSINE = 0.999   # auto reconstructs below this smallest head-branch cosine ...
 DEFAULT_MIN_F1 = 0.98        # ... or below this detection agreement F1 (docs/passes.md)
 
@@ -621,13 +627,16 @@ def _score(report: dict[str, Any]) -> float:
 
 def improves(new: dict[str, Any], cur: dict[str, Any]) -> tuple[bool, str]:
     """The selective update: ``new`` replaces ``cur`` only if it lowers the mean branch
-    rel-L2 without lowering the smallest branch cosine. (The detection F1 is reported, not
-    ruled on: over the few held-out feeds of a compile it moves by one or two detections;
-    docs/passes.md.)"""
+    rel-L2 without lowering the smallest branch cosine, and without losing more than
+    ``F1_DROP_LIMIT`` of detection F1. (A smaller F1 drop is not ruled on: over the few
+    held-out feeds of a compile F1 moves by one or two detections; docs/passes.md.)"""
     if not _score(new) < _score(cur):
         return False, "no lower mean branch rel-L2"
     if fd.min_cosine(new["branches"])[1] < fd.min_cosine(cur["branches"])[1]:
         return False, "lower min branch cosine"
+    f_new, f_cur = _f1(new), _f1(cur)
+    if f_new is not None and f_cur is not None and f_new < f_cur - F1_DROP_LIMIT:
+        return False, f"detection F1 fell by more than {F1_DROP_LIMIT:g} ({f_cur:.3f} -> {f_new:.3f})"
     return True, "lower mean branch rel-L2, min branch cosine not lower"
 
 

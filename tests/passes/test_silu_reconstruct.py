@@ -274,3 +274,17 @@ def test_compile_option_is_validated_and_reaches_the_pass():
     opts = CompileOptions(model=Path("m.onnx"), silu_reconstruct="off")
     assert _options_json(opts, [], type("Q", (), {"method": "x", "size": 1})(), "dpu", None)[
         "silu_reconstruct"] == "off"
+
+
+def test_selective_update_rules_on_branch_error_cosine_and_a_large_f1_drop():
+    def rep(rel, cos, f1):
+        return {"branches": {"box": {"cosine": 0.999, "rel_l2": 0.05},
+                             "cls": {"cosine": cos, "rel_l2": rel}},
+                "task": {"agreement_f1": f1} if f1 is not None else None}
+    cur = rep(0.40, 0.90, 0.80)
+    assert sh.improves(rep(0.30, 0.95, 0.78), cur)[0]           # small F1 noise: not ruled on
+    assert sh.improves(rep(0.30, 0.95, None), cur)[0]           # no task figure
+    ok, why = sh.improves(rep(0.30, 0.95, 0.80 - sh.F1_DROP_LIMIT - 0.01), cur)
+    assert not ok and "detection F1 fell" in why
+    assert sh.improves(rep(0.45, 0.95, 0.90), cur) == (False, "no lower mean branch rel-L2")
+    assert sh.improves(rep(0.30, 0.85, 0.90), cur) == (False, "lower min branch cosine")
