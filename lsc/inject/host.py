@@ -35,7 +35,6 @@ from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
 from statistics import median
-from typing import Callable
 
 import numpy as np
 
@@ -89,12 +88,6 @@ def post_buffers(post) -> dict[str, np.ndarray]:
                 else []
             out.update({prefix + n: a for n, a in arrays if a.base is None and a.ndim})
     return dict(sorted(out.items()))
-
-
-def run_post(post, output0, output1, at: Callable[[int], None]):
-    """``YoloSegPostprocessor.__call__`` with ``at(j)`` before stage j (``POST_STAGES``);
-    returns a copy of the detections."""
-    return post(output0, output1, at=at).copy()
 
 
 # ---------------------------------------------------------------------- the layout
@@ -190,9 +183,9 @@ class _Golden:
         if post is not None:
             _restore(post, post_state)
             o0, o1 = self.outputs.values()
-            run_post(post, o0, o1, lambda j: None)
+            post(o0, o1)
             self.post_state = _snapshot(post)
-            self.detections = run_post(post, o0, o1, lambda j: None)
+            self.detections = post(o0, o1).copy()
 
 
 def _snapshot(post) -> dict[str, np.ndarray]:
@@ -243,7 +236,7 @@ def _stage_times(target: FaultTarget, host: HostPlan, g: _Golden, post, frames: 
         if post is not None:
             _restore(post, g.post_state)
             o0, o1 = outs.values()
-            run_post(post, o0, o1, lambda j: mark(n + j))
+            post(o0, o1, at=lambda j: mark(n + j))
         mark(len(host.stages))
         for (j, a), (_, b) in zip(marks, marks[1:]):
             if j < len(host.stages) and host.phases[j] != "before":
@@ -397,7 +390,7 @@ class HostRunner:
             return Outcome.CRITICAL, "outputs differ (no detection head to judge)"
         _restore(self._post, g.post_state)
         o0, o1 = outputs.values()
-        dets = run_post(self._post, o0, o1, lambda j: None)
+        dets = self._post(o0, o1).copy()
         return self.e.judge.compare(g.detections, dets)
 
     def _judge_post(self, g: _Golden, buf: HostBuffer, byte: int, bits: range, j: int) -> tuple[Outcome, str]:
@@ -410,7 +403,7 @@ class HostRunner:
         else:
             target = arrays[buf.name[len("post."):]]
         o0, o1 = outputs.values()                # every post run starts with a restore: the flip goes with it
-        dets = run_post(self._post, o0, o1, lambda k: _flip(target, byte, bits) if k == j else None)
+        dets = self._post(o0, o1, at=lambda k: _flip(target, byte, bits) if k == j else None).copy()
         if _same_detections(dets, g.detections):
             return Outcome.MASKED, "detections identical"
         return self.e.judge.compare(g.detections, dets)

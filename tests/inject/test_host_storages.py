@@ -22,7 +22,7 @@ from lsc.compiler.driver import compile_model
 from lsc.inject.campaign import Config, open_target, prepare, run
 from lsc.inject.engine import load_engine
 from lsc.inject.faults import Fault
-from lsc.inject.host import HOST_STORAGES, STAGE_RECORD, run_post
+from lsc.inject.host import HOST_STORAGES, STAGE_RECORD
 from lsc.inject.outcome import Outcome
 from lsc.inject.report import format_text, measured_severity, summarize
 from test_inject_campaign import _rows
@@ -116,7 +116,7 @@ def test_staged_post_processing_equals_the_post_processor(engine):
     post = engine._host._post
     o0, o1 = g.outputs.values()
     want = post(o0, o1).copy()
-    got = run_post(post, o0, o1, lambda j: None)
+    got = post(o0, o1, at=lambda j: None).copy()
     for a, b in zip((want.boxes, want.scores, want.classes, want.masks), (got.boxes, got.scores, got.classes,
                                                                          got.masks)):
         assert np.array_equal(a, b)
