@@ -27,7 +27,8 @@ exporter fuses it), side by side in one run, each a fresh subprocess:
 
 - ``ort``: quantize_static as above, on the same model and the same K images;
 - ``compile-nobc``: ``lsc compile MODEL --calib IMAGES --calib-size K --no-bias-correction``
-  (everything else default; no reconstruction, which is off by default);
+  (everything else default but ``--no-reconstruct``: issue 13 item 9 measures the compile
+  without the reconstruction, whose own cost is reported per model);
 - ``compile-bc``: the same with the default bias correction;
 - with ``--baseline-src DIR``: ``compile-nobc`` again from that source tree, as
   ``compile-nobc-baseline`` (before/after a change in the same run).
@@ -107,7 +108,8 @@ def _child(args) -> None:
                       "model": str(out), **extra}))
 
 
-COMPILE_FLAGS = {"compile-nobc": ["--no-bias-correction"], "compile-bc": []}
+COMPILE_FLAGS = {"compile-nobc": ["--no-bias-correction", "--no-reconstruct"],
+                 "compile-bc": ["--no-reconstruct"]}
 
 
 def _compile_child(args, work: Path) -> tuple[Path, dict]:

@@ -26,7 +26,8 @@ Rows (every row calibrates on the same K views, ``calib.npz``):
 - ``lsc INT8 default``: ``lsc compile --calib calib.npz --calib-pool K --calib-size K``
   (backend dpu; quantized.onnx scored in ONNX Runtime, and model.xmodel in the DPU simulator on
   the first ``--dpu-check`` held-out views, which must match quantized.onnx bit for bit);
-- ``lsc INT8 --reconstruct`` and, where ``lsc compile --help`` lists it, ``--silu-reconstruct on``;
+- ``lsc INT8 --no-reconstruct`` (nearest rounding: the default reconstructs the weight
+  rounding) and, where ``lsc compile --help`` lists it, the other ``--silu-reconstruct``;
 - peers (``benchmarks/peers/quantize_peer.py``; Quark / NNCF in the peer venv
   ``benchmarks/_work/peers-venv``, ORT in lsc's venv), all on the FP32 source as lsc imports it
   (shapes pinned), lsc's CPU tail (report.json partition fallbacks at the tail) left in float:
@@ -477,9 +478,10 @@ def peer_rows(job: Job, a, entry: dict, add) -> None:
 
 
 def variant_rows(job: Job, a, entry: dict, base: Row, add) -> None:
-    """``--reconstruct`` and, for a model with SiLU, the other side of what
-    ``--silu-reconstruct auto`` decided in the default compile."""
-    variants = [("reconstruct", "lsc INT8 --reconstruct", ["--reconstruct"])]
+    """``--no-reconstruct`` (nearest rounding; the default reconstructs) and, for a model
+    with SiLU, the other side of what ``--silu-reconstruct auto`` decided in the default
+    compile."""
+    variants = [("no-reconstruct", "lsc INT8 --no-reconstruct", ["--no-reconstruct"])]
     silu = base.extra.get("silu")
     if not silu_flag_available():
         entry["silu_reconstruct"] = "not in `lsc compile --help` when this ran"
@@ -598,7 +600,7 @@ def parse_args(argv=None):
     ap.add_argument("--ff-iters", type=int, default=100,
                     help="Quark fast finetune iterations per layer (presets: 1000 / 3000)")
     ap.add_argument("--dpu-check", type=int, default=1, help="held-out views through the simulator")
-    ap.add_argument("--skip", default="", help="rows to leave out: reconstruct, silu-reconstruct, ort, nncf, quark, "
+    ap.add_argument("--skip", default="", help="rows to leave out: no-reconstruct, silu-reconstruct, ort, nncf, quark, "
                                                "quark-adaround, quark-adaquant")
     ap.add_argument("--peer-python", type=Path, default=PEER_PYTHON)
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "_work" / "real")

@@ -192,7 +192,7 @@ def _compile_options(model: str | Path, out_dir: str | Path | None, options: dic
     if unknown:
         raise LscInputError(f"unknown compile option {unknown[0]!r} (known: "
                             f"{', '.join(sorted(known))})")
-    opts = dict(options)
+    opts = {k: v for k, v in options.items() if v is not None}   # None: the default
     if "passes" in opts:
         opts["passes"] = _passes(opts["passes"])
     for key, flag in (("backend_options", "--backend-option"), ("pass_options", "--pass-option")):
@@ -220,7 +220,7 @@ def compile(model: str | Path, out_dir: str | Path | None = None, *, log: Log | 
     .npy/.npz), ``calib_method``, ``calib_pool``, ``calib_size``, ``seed``,
     ``bias_correction``, ``equalization``, ``preprocess``, ``passes`` (list or comma
     string), ``skip_passes``, ``legalize``, ``silu_compensation``, ``silu_reconstruct``, ``dump_after``,
-    ``sensitivity``, ``reconstruct``, ``reconstruct_iters``, ``refine_positions``.
+    ``sensitivity``, ``reconstruct``, ``reconstruct_iters``, ``refine_positions``, ``exit_positions``.
     ``log`` receives the stage lines (default: silent). The directory appears only when
     every stage succeeded."""
     from lsc.compiler.driver import compile_model

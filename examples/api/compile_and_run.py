@@ -14,7 +14,8 @@ ROOT = Path(__file__).resolve().parents[2]
 out_dir = Path(sys.argv[1]) if len(sys.argv) > 1 else ROOT / "out" / "api_example.lsc"
 
 result = lsc.compile(ROOT / "examples/models/yolov8n_seg_lunar_trained_320.onnx", out_dir,
-                     calib_size=4, calib_pool=8, log=print)       # a small calibration
+                     calib_size=4, calib_pool=8, log=print,       # a small calibration,
+                     reconstruct=False)                           # nearest rounding: seconds
 print(f"{len(result.fallbacks)} CPU fallbacks, {100 * result.dpu_mac_fraction:.1f} % of MACs on the DPU")
 runner = lsc.load(result.out_dir)                                 # model.xmodel, the DPU simulator
 image = lsc.scene(seed=3, size=(320, 320)).image                  # a built-in lunar scene

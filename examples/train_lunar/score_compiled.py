@@ -23,7 +23,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 
 from lsc.compiler import evaluate as ev
 from lsc.compiler.config import CompileOptions
@@ -31,17 +30,7 @@ from lsc.compiler.config import CompileOptions
 
 def split_frames(split: str, count: int, hw: tuple[int, int], data_seed: int):
     """(images, packed ground truth) of the first ``count`` frames of ``split``."""
-    if split == "test":
-        return ev.lunar_test_split(count, hw, data_seed)[:2]
-    from lsc.data.lunar import generate_scene, scene_spec
-
-    images, gts = [], []
-    for i in range(count):
-        s, _regime, params = scene_spec(data_seed, split, i)
-        sc = generate_scene(s, hw, params)
-        images.append(sc.image)
-        gts.append(ev._Packed(sc.boxes, np.ones(len(sc.classes)), sc.classes, sc.masks))
-    return images, gts
+    return ev.lunar_split(split, count, hw, data_seed)[:2]
 
 
 def rows_of(entries: list[str]):

@@ -81,20 +81,24 @@ def fake_quant(x: np.ndarray, pos: int) -> np.ndarray:
 def refine(model: onnx.ModelProto, plan: qdq.QuantPlan, pos: qdq.Positions, method: str,
            rules: Mapping | None, feeds: Iterable[dict], cfg: RefineConfig = RefineConfig(),
            score: Callable[[qdq.Positions], float | None] | None = None,
-           log: Callable[[str], None] | None = None) -> tuple[qdq.Positions, dict]:
-    """(refined positions, report section ``quantization.position_refinement``)."""
+           log: Callable[[str], None] | None = None,
+           settled: frozenset[str] = frozenset()) -> tuple[qdq.Positions, dict]:
+    """(refined positions, report section ``quantization.position_refinement``). Groups
+    in ``settled`` (roots placed on a better objective, ``lsc.calib.exit_positions``) are
+    left as they are."""
     t0 = time.perf_counter()
     if not 1 <= cfg.rounds <= MAX_ROUNDS:
         raise LscInputError(f"position refinement rounds must be in [1, {MAX_ROUNDS}], "
                             f"got {cfg.rounds}")
     feeds = list(feeds)[: cfg.samples]
-    taps = _taps(model, plan.observed, feeds, cfg.threads)
+    tapv = taps(model, plan.observed, feeds, cfg.threads)
     members = plan.groups.groups(plan.observed)
     order = {t: i for i, t in enumerate(plan.observed)}
-    roots = sorted(members, key=lambda r: min(order[t] for t in members[r]))
+    roots = sorted((r for r in members if r not in settled),
+                   key=lambda r: min(order[t] for t in members[r]))
     wbase = qdq.base_weight_positions(plan, model, method)
-    ctx = _Ctx(model, plan, taps, cfg.threads)
-    gpos = {r: pos.act[members[r][0]] for r in roots}
+    ctx = _Ctx(model, plan, tapv, cfg.threads)
+    gpos = {r: pos.act[members[r][0]] for r in members}
     cur = qdq.positions_from_groups(plan, model, gpos, method, rules, wbase)
     changes, tried, blocked = [], 0, 0
     for rnd in range(cfg.rounds):
@@ -105,7 +109,7 @@ def refine(model: onnx.ModelProto, plan: qdq.QuantPlan, pos: qdq.Positions, meth
                 continue
             tried += rnd == 0
             base = ctx.error(block, cur)
-            cands = [(d, _candidate(plan, model, gpos, r, members[r], d, method, rules, wbase,
+            cands = [(d, candidate(plan, model, gpos, r, members[r], d, method, rules, wbase,
                                     cur)) for d in STEPS]
             blocked += sum(c is None for _, c in cands)
             best, best_err = _best(ctx, block, cands, base, cfg.min_gain)
@@ -164,7 +168,7 @@ def _guard(pos, cur, changes, score, section) -> qdq.Positions:
     return refined
 
 
-def _candidate(plan, model, gpos, root, members, d, method, rules, wbase, cur):
+def candidate(plan, model, gpos, root, members, d, method, rules, wbase, cur):
     """The full assignment with ``root`` moved by ``d``, or None when the rules do not allow
     it (they move it back, or they move another group)."""
     trial = dict(gpos)
@@ -181,7 +185,7 @@ def _candidate(plan, model, gpos, root, members, d, method, rules, wbase, cur):
     return cand
 
 
-def _taps(model, names, feeds, threads) -> dict[str, np.ndarray]:
+def taps(model, names, feeds, threads) -> dict[str, np.ndarray]:
     """Float values of ``names`` on ``feeds``, stacked along a new leading axis."""
     sess = make_session(with_outputs(model, names), threads=threads)
     want = list(dict.fromkeys(names))
@@ -297,7 +301,7 @@ class _Ctx:
 
     def error(self, block: _Block, pos: qdq.Positions) -> float:
         """``Σ_outputs ‖y_q − y‖² / ‖y‖²`` of the block under ``pos`` (see the module doc)."""
-        total = sum(_rel_sq(fake_quant(self.taps[t], pos.act[t]), self.taps[t])
+        total = sum(rel_sq(fake_quant(self.taps[t], pos.act[t]), self.taps[t])
                     for t in block.own)
         if block.session is None:
             return float(total)
@@ -308,7 +312,7 @@ class _Ctx:
                                                  for k, v in feed.items()}) for i in range(n)]
         for j, o in enumerate(block.outputs):
             y = np.stack([g[j] for g in got])
-            total += _rel_sq(fake_quant(y, pos.act[o]), self.taps[o])
+            total += rel_sq(fake_quant(y, pos.act[o]), self.taps[o])
         return float(total)
 
     def _operands(self, block: _Block, pos: qdq.Positions) -> dict[str, np.ndarray]:
@@ -330,7 +334,7 @@ class _Ctx:
         return feed
 
 
-def _rel_sq(q: np.ndarray, ref: np.ndarray) -> float:
+def rel_sq(q: np.ndarray, ref: np.ndarray) -> float:
     d = (q.astype(np.float64) - ref.astype(np.float64)).ravel()
     e = float(np.square(ref.astype(np.float64)).sum())
     return float(np.square(d).sum()) / e if e > 0 else float(np.square(d).sum())

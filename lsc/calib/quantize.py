@@ -85,8 +85,9 @@ class QuantConfig:
     # off by default, on ``sensitivity_samples`` of the held-out evaluation candidates.
     sensitivity: bool = False
     sensitivity_samples: int = 4
-    # Layer-wise reconstruction of the weight rounding (lsc.calib.reconstruct, AdaRound;
-    # ``lsc compile --reconstruct``) between the fix positions and bias correction.
+    # Layer-wise reconstruction of the weight rounding (lsc.calib.reconstruct, AdaRound)
+    # between the fix positions and bias correction. Off here; ``lsc compile`` turns it on
+    # unless ``--no-reconstruct`` (lsc.compiler.config.DEFAULT_RECONSTRUCT).
     reconstruct: bool = False
     reconstruct_iters: int = RECONSTRUCT_ITERS
     # The backend's QuantScheme.finalize: rewrites the quantized model so ORT computes the
@@ -100,6 +101,10 @@ class QuantConfig:
     # --refine-positions``): ±1 per position group, scored on its consumer block.
     refine_positions: bool = False
     refine_samples: int = 4
+    # DPU-exit positions scored on the CPU region's outputs (lsc.calib.exit_positions;
+    # ``lsc compile --no-exit-positions`` turns it off).
+    exit_positions: bool = True
+    exit_samples: int = 8
     # Progress bars over the image loops (lsc.ir.progress): the caller's decision, passed in.
     progress: Progress = OFF
 
@@ -363,10 +368,24 @@ def _reconstruct(model, plan, pos, source, picked, cfg, ref_outputs, eval_feeds)
         log.info, progress=cfg.progress)
 
 
-def _refine_positions(model, plan, pos, source, picked, cfg, ref_outputs, eval_feeds):
+def _exit_positions(model, plan, pos, source, picked, cfg):
+    """(positions, report section) with the DPU exits placed on the CPU region's error, or
+    (``pos``, None) without ``cfg.exit_positions`` or exits (lsc.calib.exit_positions)."""
+    if not cfg.exit_positions:
+        return pos, None
+    from lsc.calib import exit_positions
+
+    return exit_positions.place(
+        model, plan, pos, cfg.fixpos, cfg.act_rules, (f for _, f in source.iter_feeds(picked)),
+        exit_positions.ExitConfig(samples=cfg.exit_samples, threads=_threads(cfg)), log.info)
+
+
+def _refine_positions(model, plan, pos, source, picked, cfg, ref_outputs, eval_feeds,
+                      settled=frozenset()):
     """(refined positions, report section) or (``pos``, None) without
     ``cfg.refine_positions`` (lsc.calib.position_refine); guarded by the held-out output
-    error of the shipped form when there are evaluation images."""
+    error of the shipped form when there are evaluation images. ``settled``: group roots
+    the exit placement chose, left alone."""
     if not cfg.refine_positions:
         return pos, None
     from lsc.calib import position_refine
@@ -376,7 +395,8 @@ def _refine_positions(model, plan, pos, source, picked, cfg, ref_outputs, eval_f
                                eval_feeds, th)) if eval_feeds else None)
     return position_refine.refine(
         model, plan, pos, cfg.fixpos, cfg.act_rules, (f for _, f in source.iter_feeds(picked)),
-        position_refine.RefineConfig(samples=cfg.refine_samples, threads=th), score, log.info)
+        position_refine.RefineConfig(samples=cfg.refine_samples, threads=th), score, log.info,
+        settled)
 
 
 def _variant(model, plan, source, picked, cfg, ref_outputs, eval_feeds, stats=None):
@@ -387,8 +407,10 @@ def _variant(model, plan, source, picked, cfg, ref_outputs, eval_feeds, stats=No
     same model (its ``"stats"``), reused instead of recomputed."""
     hists, fp_means, scores = stats or _statistics(model, plan, source, picked, cfg)
     pos = qdq.resolve_positions(plan, model, hists, cfg.fixpos, cfg.act_rules)
+    pos, exits = _exit_positions(model, plan, pos, source, picked, cfg)
+    settled = frozenset(exits["placed"]) if exits else frozenset()
     pos, refined = _refine_positions(model, plan, pos, source, picked, cfg, ref_outputs,
-                                     eval_feeds)
+                                     eval_feeds, settled)
     th = _threads(cfg)
     fmodel, recon = _reconstruct(model, plan, pos, source, picked, cfg, ref_outputs, eval_feeds)
     q0, info0 = qdq.build(fmodel, plan, pos)
@@ -413,7 +435,7 @@ def _variant(model, plan, source, picked, cfg, ref_outputs, eval_feeds, stats=No
     return {"model": qmodel, "info": info, "positions": pos, "scores": scores,
             "bias_correction": section, "error": err, "error_before_bc": err0,
             "final": final, "float_model": model, "reconstruction": recon,
-            "position_refinement": refined,
+            "position_refinement": refined, "exit_positions": exits,
             "hists": {t: h.amax for t, h in hists.items()},
             "stats": (hists, fp_means, scores)}
 
@@ -508,6 +530,7 @@ def quantize(model: onnx.ModelProto, dpu_nodes: set[str], source: CalibSource,
         **({"reconstruction": result["reconstruction"]} if result["reconstruction"] else {}),
         **({"position_refinement": result["position_refinement"]}
            if result["position_refinement"] else {}),
+        **({"exit_positions": result["exit_positions"]} if result["exit_positions"] else {}),
         "equalization": eq_stats,
         "output_error": _output_error(result, cfg, [source.ids[i] for i in eval_idx], say),
         "dpu_nodes": len(plan.dpu_nodes), "quantized_tensors": len(plan.observed),
@@ -541,8 +564,10 @@ def _output_error(result: dict, cfg: QuantConfig, eval_ids: list[str], say) -> d
     if err is not None and not err <= INT8_ERROR_WARNING:
         out["warning"] = (f"INT8 vs FP32 mean output rel-L2 {err:.3g} > {INT8_ERROR_WARNING} on "
                           f"{len(eval_ids)} held-out calibration images: the INT8 model does not "
-                          f"keep the FP32 model's outputs (try --reconstruct; `lsc compile "
-                          f"--sensitivity` ranks the layers)")
+                          f"keep the FP32 model's outputs ("
+                          + ("the weight rounding was reconstructed" if cfg.reconstruct
+                             else "try --reconstruct")
+                          + "; `lsc compile --sensitivity` ranks the layers)")
         say(f"quantization: warning: {out['warning']}")
     return out
 

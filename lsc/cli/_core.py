@@ -120,21 +120,27 @@ def cli(debug: bool, quiet: bool) -> None:
 @click.option("--sensitivity", is_flag=True,
               help="Per-layer quantization sensitivity into report.json (see `lsc report "
                    "--sensitivity`; 2 forwards per DPU layer and held-out input).")
-@click.option("--reconstruct/--no-reconstruct", default=False, show_default=True,
+@click.option("--reconstruct/--no-reconstruct", default=None,
               help="Learn each DPU conv's int8 weight rounding layer by layer (AdaRound, "
-                   "label-free, on the calibration images; docs/calibration.md).")
+                   "label-free, on the calibration images; minutes on 2 cores for a "
+                   "YOLOv8n-seg). Default: on; --no-reconstruct rounds to nearest "
+                   "(docs/calibration.md).")
 @click.option("--reconstruct-iters", type=int, default=None,
               help="Gradient steps per layer for --reconstruct (default: docs/calibration.md).")
 @click.option("--refine-positions/--no-refine-positions", default=False, show_default=True,
               help="Output-aware fix positions: try ±1 on each position group, keep what "
                    "lowers its consumer block's error (docs/calibration.md).")
+@click.option("--exit-positions/--no-exit-positions", default=True, show_default=True,
+              help="Place each DPU exit's fix position on the error of what the CPU makes "
+                   "of it (a YOLO head's scores and boxes), not on its own rounding "
+                   "(docs/calibration.md).")
 @click.option("--json", "as_json", is_flag=True, help="Print report.json instead of text.")
 @click.option("--debug", is_flag=True, help="Show tracebacks and near-miss details.")
 @quiet_option
 def compile_cmd(model, out_dir, backend, target, backend_options, pass_options, input_shapes, calib, calib_method, calib_pool,
                 calib_size, seed, bias_correction, equalization, preprocess, passes,
                 skip_passes, no_legalize, no_silu_compensation, silu_reconstruct, dump_after, sensitivity,
-                reconstruct, reconstruct_iters, refine_positions, as_json, debug):
+                reconstruct, reconstruct_iters, refine_positions, exit_positions, as_json, debug):
     """Compile MODEL.onnx into OUT_DIR (optimized.onnx, quantized.onnx, model.xmodel, report.json)."""
     from lsc import api
 
@@ -150,7 +156,8 @@ def compile_cmd(model, out_dir, backend, target, backend_options, pass_options, 
         silu_compensation=not no_silu_compensation, silu_reconstruct=silu_reconstruct,
         dump_after=dump_after,
         sensitivity=sensitivity, reconstruct=reconstruct, reconstruct_iters=reconstruct_iters,
-        refine_positions=refine_positions, debug=_DEBUG["on"])
+        refine_positions=refine_positions, exit_positions=exit_positions,
+        debug=_DEBUG["on"])
     if as_json:
         _emit_json(result.report)
 

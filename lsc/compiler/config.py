@@ -9,6 +9,9 @@ from lsc.errors import LscInputError
 
 CALIB_METHODS = ("avis", "random", "kcenter")
 DEFAULT_PREPROCESS = "yolo"
+#: ``lsc compile`` reconstructs the weight rounding unless ``--no-reconstruct``: chosen on the
+#: lunar val split (docs/calibration.md, "Choosing the default on val")
+DEFAULT_RECONSTRUCT = True
 
 
 @dataclass(frozen=True)
@@ -38,9 +41,10 @@ class CompileOptions:
     dump_after: Path | None = None
     fidelity_samples: int = 8
     sensitivity: bool = False        # --sensitivity: per-layer analysis (lsc.calib.sensitivity)
-    reconstruct: bool = False        # --reconstruct: learned weight rounding (lsc.calib.reconstruct)
+    reconstruct: bool = DEFAULT_RECONSTRUCT   # --no-reconstruct: nearest rounding (lsc.calib.reconstruct)
     reconstruct_iters: int | None = None  # --reconstruct-iters; None: the default (__post_init__)
     refine_positions: bool = False   # --refine-positions: output-aware fix positions
+    exit_positions: bool = True      # --no-exit-positions: DPU exits on their own rounding
     debug: bool = False
 
     preprocess_given: bool = field(default=False, init=False, repr=False, compare=False)

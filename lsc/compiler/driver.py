@@ -81,7 +81,8 @@ def compile_model(opts: CompileOptions, log: Callable[[str], None] = print,
                        seed=opts.seed, bias_correction=opts.bias_correction,
                        equalization=opts.equalization, sensitivity=opts.sensitivity,
                        reconstruct=opts.reconstruct, reconstruct_iters=opts.reconstruct_iters,
-                       refine_positions=opts.refine_positions, progress=progress)
+                       refine_positions=opts.refine_positions,
+                       exit_positions=opts.exit_positions, progress=progress)
     qcfg.validate()
     stages = _Stages()
 
@@ -255,4 +256,4 @@ def _options_json(opts: CompileOptions, pass_names: list[str], qcfg, backend: st
             "silu_compensation": opts.silu_compensation, "silu_reconstruct": opts.silu_reconstruct,
             "sensitivity": opts.sensitivity,
             "reconstruct": opts.reconstruct, "reconstruct_iters": opts.reconstruct_iters,
-            "refine_positions": opts.refine_positions}
+            "refine_positions": opts.refine_positions, "exit_positions": opts.exit_positions}

@@ -207,18 +207,21 @@ class MatchLists:
 
 @dataclass(frozen=True)
 class CalibConfig:
-    """One compile: calibration method, pool N, set size K, seed, bias correction."""
+    """One compile: calibration method, pool N, set size K, seed, bias correction, weight
+    reconstruction (only the ``default`` row: the paper's RC / AVIS rows round to nearest)."""
 
     method: str
     pool: int
     size: int
     seed: int
     bias_correction: bool
+    reconstruct: bool = False
 
     @property
     def key(self) -> str:
         return (f"{self.method}-N{self.pool}-K{self.size}-s{self.seed}"
-                f"-{'bc' if self.bias_correction else 'nobc'}")
+                f"-{'bc' if self.bias_correction else 'nobc'}"
+                + ("-recon" if self.reconstruct else ""))
 
 
 class _Packed:
@@ -279,11 +282,18 @@ def parse_names(text: str, allowed: Sequence[str], what: str) -> tuple[str, ...]
 def lunar_test_split(count: int, size: tuple[int, int], data_seed: int = 0,
                      progress: Progress = OFF):
     """(images uint8 list, packed ground truth, scene seeds, regimes) of the test split."""
+    return lunar_split("test", count, size, data_seed, progress)
+
+
+def lunar_split(split: str, count: int, size: tuple[int, int], data_seed: int = 0,
+                progress: Progress = OFF):
+    """(images uint8 list, packed ground truth, scene seeds, regimes) of the first ``count``
+    frames of the lunar ``split`` (``test``, ``val``, ...) of ``data_seed``."""
     from lsc.data.lunar import generate_scene, scene_spec
 
     images, gts, seeds, regimes = [], [], [], []
-    for i in progress(range(count), total=count, desc="eval: test split"):
-        s, reg, params = scene_spec(data_seed, "test", i)
+    for i in progress(range(count), total=count, desc=f"eval: {split} split"):
+        s, reg, params = scene_spec(data_seed, split, i)
         sc = generate_scene(s, size, params)
         images.append(sc.image)
         gts.append(_Packed(sc.boxes, np.ones(len(sc.classes)), sc.classes, sc.masks))
@@ -378,6 +388,7 @@ class _Scorer:
 def plan(methods: Sequence[str], seeds: Sequence[int], pool: int, size: int,
          default_pool: int, default_size: int) -> dict[str, list[CalibConfig]]:
     """Row name -> the configurations it averages over."""
+    from lsc.compiler.config import DEFAULT_RECONSTRUCT
     from lsc.compiler.driver import DEFAULT_CALIB_METHOD
 
     rows = {}
@@ -391,7 +402,8 @@ def plan(methods: Sequence[str], seeds: Sequence[int], pool: int, size: int,
         elif name == "avis_bc":
             rows[name] = [CalibConfig("avis", pool, size, seeds[0], True)]
         elif name == "default":
-            rows[name] = [CalibConfig(DEFAULT_CALIB_METHOD, default_pool, default_size, 0, True)]
+            rows[name] = [CalibConfig(DEFAULT_CALIB_METHOD, default_pool, default_size, 0, True,
+                                      DEFAULT_RECONSTRUCT)]
         else:
             raise LscInputError(f"unknown method row {name!r}; choose from {', '.join(METHODS)}")
     return rows
@@ -566,7 +578,8 @@ def evaluate(model_path: str | Path, out_dir: str | Path, test_count: int = 100,
             res = timed(f"compile:{key}", lambda: compile_model(CompileOptions(
                 model=model_path, out_dir=Path(work) / key, calib_method=c.method,
                 calib_pool=c.pool, calib_size=c.size, seed=c.seed,
-                bias_correction=c.bias_correction), log=lambda _m: None, progress=progress))
+                bias_correction=c.bias_correction, reconstruct=c.reconstruct),
+                log=lambda _m: None, progress=progress))
             if fp32 is None:
                 opt = float_backend.load(res.out_dir / float_backend.artifact)
                 fp32, kept["fp32"] = timed("run:fp32", lambda: scorer.score(opt.run, "eval: fp32"))

@@ -61,6 +61,12 @@ def format_quantization(q: dict[str, Any]) -> str:
     line += f"; equalization {'applied' if eq.get('applied') else 'not applied'} ({eq.get('mode')})"
     if isinstance(bc, dict) and "layers" in bc:
         line += f"; bias correction on {len(bc['layers'])} layers"
+    ex, rc = q.get("exit_positions"), q.get("reconstruction")
+    if ex:
+        line += f"; exit positions moved {ex['changed']} of {ex['groups']} DPU exits"
+    if rc:
+        line += (f"; weight rounding reconstructed in {rc.get('kept', 0)} convs "
+                 f"({rc.get('seconds', 0):.0f} s)")
     if err.get("warning"):
         line += f"\nquantization: warning: {err['warning']}"
     return line

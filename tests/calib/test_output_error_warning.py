@@ -32,3 +32,9 @@ def test_no_warning_at_or_below_the_threshold_and_one_for_nan():
     assert "warning" in out and len(said) == 1
     out, said = _err(None)            # no held-out image to measure on
     assert "warning" not in out and said == []
+
+
+def test_the_advice_does_not_suggest_a_reconstruction_that_already_ran():
+    out = _output_error({"error": 1.13, "error_before_bc": 5.6},
+                        QuantConfig(reconstruct=True), ["a"], lambda _: None)
+    assert "--reconstruct" not in out["warning"] and "reconstructed" in out["warning"]

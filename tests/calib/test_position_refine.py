@@ -50,6 +50,20 @@ def _rules():
     return registry.get("dpu").quant_scheme(None).act_rules
 
 
+def minmse_positions(model, plan, feeds) -> qdq.Positions:
+    """MinMSE positions of ``plan`` from |x| histograms of ``model`` on ``feeds``, with the
+    DPU's activation rules (what the quantizer places before any refinement)."""
+    from lsc.calib.observers import AbsHistogram
+    from lsc.ir.ort import with_outputs
+
+    sess = make_session(with_outputs(model, plan.observed))
+    hists = {t: AbsHistogram(2048) for t in plan.observed}
+    for f in feeds:
+        for t, v in zip(plan.observed, sess.run(plan.observed, f)):
+            hists[t].update(v)
+    return qdq.resolve_positions(plan, model, hists, "minmse", _rules())
+
+
 def _quantize(tmp_path, model, refine, nodes=None, **kw):
     p = tmp_path / "cal.npz"
     np.savez(p, images=textured(16, 32, seed=3))
@@ -106,15 +120,7 @@ def test_refined_positions_satisfy_the_rules_and_a_blocked_move_is_not_taken(tmp
         plan = qdq.plan(model, nodes or {n.name for n in model.graph.node})
         rng = np.random.default_rng(0)
         feeds = [{"images": textured(1, 32, seed=int(s))} for s in rng.integers(0, 99, 3)]
-        from lsc.calib.observers import AbsHistogram
-        from lsc.ir.ort import with_outputs
-
-        sess = make_session(with_outputs(model, plan.observed))
-        hists = {t: AbsHistogram(2048) for t in plan.observed}
-        for f in feeds:
-            for t, v in zip(plan.observed, sess.run(plan.observed, f)):
-                hists[t].update(v)
-        pos = qdq.resolve_positions(plan, model, hists, "minmse", _rules())
+        pos = minmse_positions(model, plan, feeds)
         out, _ = position_refine.refine(model, plan, pos, "minmse", _rules(), feeds)
         assert qdq.violations(plan, model, out, _rules()) == []
 

@@ -26,7 +26,7 @@ def out_dir(tmp_path_factory) -> Path:
 
     out = tmp_path_factory.mktemp("predict") / "trained.lsc"
     compile_model(CompileOptions(model=MODEL, out_dir=out, calib_pool=8, calib_size=4,
-                                 bias_correction=False),
+                                 bias_correction=False, reconstruct=False),
                   log=lambda m: None)
     return out
 

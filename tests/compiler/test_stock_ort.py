@@ -112,7 +112,10 @@ def test_released_yolov8n_compiles_and_loads(tmp_path, capsys, opset):
     capsys.readouterr()
     # Default (k-center) selection: every synthetic lunar scene has AVIS excess < 0 for this
     # model (its flat frame scores higher), so eligibility falls back to input variance.
-    rc = main(["compile", str(p), "-o", str(out), "--calib-pool", "2", "--calib-size", "1"])
+    # --no-reconstruct: the weight values change nothing this test checks (the artifacts'
+    # ops, opsets and loading), and the reconstruction would cost minutes here
+    rc = main(["compile", str(p), "-o", str(out), "--calib-pool", "2", "--calib-size", "1",
+               "--no-reconstruct"])
     cap = capsys.readouterr()
     assert rc == 0, cap.err
     feed = np.random.default_rng(0).random((1, 3, 1024, 1024), dtype=np.float32)
