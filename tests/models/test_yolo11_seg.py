@@ -88,7 +88,8 @@ def test_compiles_at_160(y160, tmp_path):
 
     path, _ = y160
     lines: list[str] = []
-    res = compile_model(CompileOptions(model=path, out_dir=tmp_path / "out", calib_pool=4, calib_size=2),
+    res = compile_model(CompileOptions(model=path, out_dir=tmp_path / "out", calib_pool=4, calib_size=2,
+                                       reconstruct=False),     # the partition, not the weights
                         log=lines.append)
     rep = res.report
     rec = next(p for p in rep["passes"] if p["name"] == "attention-to-projection")

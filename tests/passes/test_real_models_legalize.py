@@ -32,7 +32,8 @@ def _compile_and_diff(src: Path, out: Path, shapes: dict | None = None):
     from lsc.compiler.driver import compile_model
 
     res = compile_model(CompileOptions(model=src, out_dir=out, input_shapes=shapes or {},
-                                       calib_pool=2, calib_size=2, fidelity_samples=2),
+                                       calib_pool=2, calib_size=2, fidelity_samples=2,
+                                       reconstruct=False),     # legality, not weight values
                         log=lambda m: None)
     rep = res.report
     return rep, diff_out_dir(out, n=1)
