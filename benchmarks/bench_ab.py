@@ -8,7 +8,8 @@ ONNX Runtime and is scored with ``lsc eval``'s post-processing (mask mAP50-95), 
 mean over images of the two outputs' relative L2 against the baseline's FP32
 ``optimized.onnx``, and for every other arm a paired bootstrap (1000 resamples over images,
 the same resampled images for both arms) of its mAP minus the baseline's. Prints and writes
-OUT/ab.json.
+OUT/ab.json. Without ``--arm``, the comparison the quantizer's default was chosen on
+(``DEFAULT_ARMS``; docs/calibration.md, "Choosing the default on val").
 
     nice -n 10 .venv/bin/python benchmarks/bench_ab.py --out benchmarks/_work/ab-exit \\
         --arm "own=--no-exit-positions" --arm "exit=--exit-positions" --val 300
@@ -25,6 +26,8 @@ from pathlib import Path
 import numpy as np
 
 DEFAULT_MODEL = "examples/models/yolov8n_seg_lunar_trained_320.onnx"
+DEFAULT_ARMS = ("exit=--no-reconstruct", "refine=--no-reconstruct --refine-positions",
+                "recon=--reconstruct", "both=--reconstruct --refine-positions")
 
 
 def split(name: str, count: int, size) -> tuple[list, list]:
@@ -109,12 +112,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", default=DEFAULT_MODEL)
     ap.add_argument("--out", type=Path, default=Path("benchmarks/_work/ab"))
-    ap.add_argument("--arm", action="append", required=True,
-                    help="NAME=FLAGS (the first is the baseline); at least two")
-    ap.add_argument("--val", type=int, default=50)
+    ap.add_argument("--arm", action="append",
+                    help="NAME=FLAGS (the first is the baseline); at least two (default: "
+                         "DEFAULT_ARMS)")
+    ap.add_argument("--val", type=int, default=300)
     ap.add_argument("--test", type=int, default=100)
     a = ap.parse_args()
-    arms = dict(parse_arm(t) for t in a.arm)
+    arms = dict(parse_arm(t) for t in (a.arm or DEFAULT_ARMS))
     if len(arms) < 2:
         raise SystemExit("give at least two distinct --arm NAME=FLAGS")
     run(a.model, a.out, arms, a.val, a.test)
