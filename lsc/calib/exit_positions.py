@@ -63,7 +63,7 @@ class ExitConfig:
 @dataclass(frozen=True)
 class _Region:
     session: object
-    inputs: tuple[str, ...]     # exits and graph inputs the CPU region reads
+    inputs: tuple[str, ...]     # what the tail reads and does not make (the exits among them)
     outputs: tuple[str, ...]    # graph outputs produced on the CPU
     layout: YoloLayout | None = None   # a YOLOv8 head's output0 among them
 
