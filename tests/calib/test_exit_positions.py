@@ -187,3 +187,11 @@ def test_the_summary_line_names_the_exit_placement_and_the_reconstruction():
     assert "exit positions moved 3 of 9 DPU exits" in line
     assert "weight rounding reconstructed in 29 convs (59 s)" in line
     assert "exit positions" not in format_quantization({"fix_pos_method": "minmse"})
+
+
+def test_exit_placement_does_not_depend_on_the_thread_count(tmp_path):
+    one = _quantize(tmp_path, mixed_net(), nodes=dpu_nodes(mixed_net()), threads=1)
+    two = _quantize(tmp_path, mixed_net(), nodes=dpu_nodes(mixed_net()), threads=2)
+    assert one.model.SerializeToString() == two.model.SerializeToString()
+    assert one.report_sections["quantization"]["exit_positions"]["changes"] == \
+        two.report_sections["quantization"]["exit_positions"]["changes"]
