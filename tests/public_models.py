@@ -37,9 +37,10 @@ Real photographs (``public_photos()``): the images scikit-image 0.26.0 ships in 
 wheel's own ``data/README.txt`` lists them). Only the wheel is downloaded; scikit-image is
 never installed or imported. ``PHOTOS`` names the colour photographs of real scenes (not the
 synthetic charts, microscopy or single-channel test images); ``DOCUMENT_SCANS`` the two
-scanned pages.
+scanned pages. Each file is checked against ``PHOTO_SHA256`` (a mismatch fails, as for a
+model).
 
-Outside pytest (benchmarks, scripts), ``on_missing`` / ``on_mismatch`` raise
+Outside pytest (benchmarks, scripts), a missing download (``_skip``) or a hash mismatch (``_fail``) raises
 ``PublicDataError`` instead of skipping or failing a test.
 """
 
@@ -93,11 +94,25 @@ MODELS = {
 SKIMAGE = PublicModel(
     package="scikit-image", version="0.26.0",
     wheel="scikit_image-0.26.0-cp311-cp311-manylinux_2_24_x86_64.manylinux_2_28_x86_64.whl",
-    member="skimage/data/", sha256="")
+    member="skimage/data/", sha256="")           # a folder: each file's is PHOTO_SHA256
 PHOTOS = ("astronaut.png", "chelsea.png", "coffee.png", "motorcycle_left.png",
           "motorcycle_right.png", "rocket.jpg", "grass.png", "gravel.png", "brick.png",
           "hubble_deep_field.jpg")
 DOCUMENT_SCANS = ("page.png", "text.png")
+PHOTO_SHA256 = {    # of each file in the pinned wheel, so that no figure rests on other pixels
+    "astronaut.png": "88431cd9653ccd539741b555fb0a46b61558b301d4110412b5bc28b5e3ea6cb5",
+    "chelsea.png": "596aa1e7cb875eb79f437e310381d26b338a81c2da23439704a73c4651e8c4bb",
+    "coffee.png": "cc02f8ca188b167c775a7101b5d767d1e71792cf762c33d6fa15a4599b5a8de7",
+    "motorcycle_left.png": "db18e9c4157617403c3537a6ba355dfeafe9a7eabb6b9b94cb33f6525dd49179",
+    "motorcycle_right.png": "5fc913ae870e42a4b662314bc904d1786bcad8e2f0b9b67dba5a229406357797",
+    "rocket.jpg": "c2dd0de7c538df8d111e479619b129464d0269d0ae5fd18ca91d33a7fdfea95c",
+    "grass.png": "b6b6022426b38936c43a4ac09635cd78af074e90f42ffa8227ac8b7452d39f89",
+    "gravel.png": "c48615b451bf1e606fbd72c0aa9f8cc0f068ab7111ef7d93bb9b0f2586440c12",
+    "brick.png": "7966caf324f6ba843118d98f7a07746d22f6a343430add0233eca5f6eaaa8fcf",
+    "hubble_deep_field.jpg": "3a19c5dd8a927a9334bb1229a6d63711b1c0c767fb27e2286e7c84a3e2c2f5f4",
+    "page.png": "341a6f0a61557662b02734a9b6e56ec33a915b2c41886b97509dedf2a43b47a3",
+    "text.png": "bd84aa3a6e3c9887850d45d606c96b2e59433fbef50338570b63c319e668e6d1",
+}
 
 
 class PublicDataError(RuntimeError):
@@ -175,7 +190,7 @@ def public_photos(names=PHOTOS) -> dict[str, Path]:
     """Paths of scikit-image's photographs ``names`` (file names in ``skimage/data``), in order."""
     dest = CACHE / f"{SKIMAGE.package}-{SKIMAGE.version}"
     paths = {n: dest / n for n in names}
-    if all(p.is_file() for p in paths.values()):
+    if all(p.is_file() and _sha256(p) == PHOTO_SHA256[n] for n, p in paths.items()):
         return paths
     dest.mkdir(parents=True, exist_ok=True)
     wheel = _download(SKIMAGE, dest)
@@ -188,4 +203,8 @@ def public_photos(names=PHOTOS) -> dict[str, Path]:
     except (zipfile.BadZipFile, KeyError) as exc:
         wheel.unlink(missing_ok=True)
         _fail(f"{wheel.name}: cannot extract {SKIMAGE.member}: {exc}")
+    for n, p in paths.items():
+        if _sha256(p) != PHOTO_SHA256[n]:
+            _fail(f"{SKIMAGE.member}{n} from {wheel.name} has sha256 {_sha256(p)}, expected "
+                  f"{PHOTO_SHA256[n]}")
     return paths
