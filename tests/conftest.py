@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
+import importlib.util
+import sys
+from pathlib import Path
+
 import numpy as np
 import onnx
 import pytest
@@ -64,3 +69,19 @@ def dpu_finalize():
     from lsc.backends import registry
 
     return registry.get("dpu").quant_scheme(None).finalize
+
+
+@contextlib.contextmanager
+def bench_module(name: str):
+    """benchmarks/<name>.py imported as module ``name`` (registered in sys.modules while the
+    caller holds it, so the benchmark's own dataclasses and pickles resolve), for the tests of
+    a benchmark's metrics."""
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    try:
+        spec.loader.exec_module(mod)
+        yield mod
+    finally:
+        del sys.modules[name]

@@ -4,23 +4,19 @@ default arms are the documented comparison, and the paired score compares like w
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from pathlib import Path
 
 import pytest
+
+from tests.conftest import bench_module
 
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_ab.py"
 
 
 @pytest.fixture(scope="module")
 def ab():
-    spec = importlib.util.spec_from_file_location("bench_ab", BENCH)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["bench_ab"] = mod
-    spec.loader.exec_module(mod)
-    yield mod
-    del sys.modules["bench_ab"]
+    with bench_module("bench_ab") as mod:
+        yield mod
 
 
 def test_arms_are_split_like_a_shell_line_and_never_evaluated(ab):

@@ -4,24 +4,16 @@ detection matching and the PP-OCR map IoU."""
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 
-BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_legalize.py"
+from tests.conftest import bench_module
 
 
 @pytest.fixture(scope="module")
 def bl():
-    spec = importlib.util.spec_from_file_location("bench_legalize", BENCH)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["bench_legalize"] = mod
-    spec.loader.exec_module(mod)
-    yield mod
-    del sys.modules["bench_legalize"]
+    with bench_module("bench_legalize") as mod:
+        yield mod
 
 
 def test_rel_l2_survives_an_all_zero_reference_image(bl):

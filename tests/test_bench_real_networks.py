@@ -4,26 +4,18 @@ IoU, the photo split (no source on both sides) and the DPU-legality check of a Q
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import numpy as np
 import onnx
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
-BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_real_networks.py"
+from tests.conftest import bench_module
 
 
 @pytest.fixture(scope="module")
 def rn():
-    spec = importlib.util.spec_from_file_location("bench_real_networks", BENCH)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["bench_real_networks"] = mod
-    spec.loader.exec_module(mod)
-    yield mod
-    del sys.modules["bench_real_networks"]
+    with bench_module("bench_real_networks") as mod:
+        yield mod
 
 
 def _output0(boxes, scores):
