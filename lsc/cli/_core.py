@@ -130,10 +130,10 @@ def cli(debug: bool, quiet: bool) -> None:
 @click.option("--refine-positions/--no-refine-positions", default=False, show_default=True,
               help="Output-aware fix positions: try ±1 on each position group, keep what "
                    "lowers its consumer block's error (docs/calibration.md).")
-@click.option("--exit-positions/--no-exit-positions", default=True, show_default=True,
+@click.option("--exit-positions/--no-exit-positions", default=None,
               help="Place each DPU exit's fix position on the error of what the CPU makes "
-                   "of it (a YOLO head's scores and boxes), not on its own rounding "
-                   "(docs/calibration.md).")
+                   "of it (a YOLO head's scores and boxes), not on its own rounding. "
+                   "Default: on (docs/calibration.md).")
 @click.option("--json", "as_json", is_flag=True, help="Print report.json instead of text.")
 @click.option("--debug", is_flag=True, help="Show tracebacks and near-miss details.")
 @quiet_option
