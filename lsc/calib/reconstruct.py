@@ -73,7 +73,8 @@ from lsc.calib import bias_correction, fixpos
 from lsc.calib.observer_chain import ObserverChain
 from lsc.errors import LscInternalError
 from lsc.ir.blas import one_blas_thread as _one_blas_thread
-from lsc.ir.conv_patches import ConvGeometry, conv_geometry, onnx_layout, patches, weight_layout
+from lsc.ir.conv_patches import (ConvGeometry, conv_geometry, onnx_layout, padded, patches,
+                                 weight_layout)
 from lsc.ir.graph import attr, initializer_map
 from lsc.ir.progress import OFF, Progress
 
@@ -146,8 +147,9 @@ class _Samples:
 
     def add_input(self, n: int, x: np.ndarray, out_hw: tuple[int, int]) -> None:
         """Image ``n``'s input (1, C, H, W) at the sampled positions of an (ho, wo) output."""
+        xp = padded(x, self.geo)
         for key, flat in zip(("xt", "xh"), self._positions(n, *out_hw)):
-            self.parts[key].append(patches(x, self.geo, flat, out_hw[1]))
+            self.parts[key].append(patches(xp, self.geo, flat, out_hw[1]))
 
     def add_target(self, n: int, y: np.ndarray) -> None:
         """Image ``n``'s float fused output (1, cout, ho, wo) at the sampled positions."""

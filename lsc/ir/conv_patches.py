@@ -35,11 +35,16 @@ def conv_geometry(node: onnx.NodeProto, w: np.ndarray) -> ConvGeometry:
                         (pads[0], pads[1], pads[2], pads[3]), int(attr(node, "group", 1) or 1))
 
 
-def patches(x: np.ndarray, geo: ConvGeometry, flat: np.ndarray, out_w: int) -> np.ndarray:
-    """The receptive-field patches of a (1, C, H, W) input at output positions ``flat``
-    (row-major in an output of width ``out_w``): (g, P, kh·kw·C/g), zero padded as the conv."""
+def padded(x: np.ndarray, geo: ConvGeometry) -> np.ndarray:
+    """A (1, C, H, W) input as the conv reads it: (H + pads, W + pads, C), zero padded. Pad
+    once per input and take every position set from it with ``patches``."""
     t, l, b, r = geo.pads
-    xp = np.pad(np.asarray(x, np.float32)[0].transpose(1, 2, 0), ((t, b), (l, r), (0, 0)))
+    return np.pad(np.asarray(x, np.float32)[0].transpose(1, 2, 0), ((t, b), (l, r), (0, 0)))
+
+
+def patches(xp: np.ndarray, geo: ConvGeometry, flat: np.ndarray, out_w: int) -> np.ndarray:
+    """The receptive-field patches of a ``padded`` input at output positions ``flat``
+    (row-major in an output of width ``out_w``): (g, P, kh·kw·C/g)."""
     oy, ox = np.divmod(flat, out_w)
     iy = oy[:, None] * geo.stride[0] + np.arange(geo.kh) * geo.dilation[0]
     ix = ox[:, None] * geo.stride[1] + np.arange(geo.kw) * geo.dilation[1]

@@ -73,7 +73,8 @@ import onnx
 from onnx import helper, numpy_helper
 
 from lsc.ir.blas import one_blas_thread
-from lsc.ir.conv_patches import ConvGeometry, conv_geometry, onnx_layout, patches, weight_layout
+from lsc.ir.conv_patches import (ConvGeometry, conv_geometry, onnx_layout, padded, patches,
+                                 weight_layout)
 from lsc.ir.graph import attr, remove_unused_initializers, value_shapes
 from lsc.passes import activation_stats as st
 from lsc.passes.base import GraphView
@@ -93,6 +94,11 @@ class ReconConfig:
     seed: int = 0
     # per-channel slopes α tried for hardswish(α·z)/α ≈ silu(z) (1: plain hardswish)
     slopes: tuple[float, ...] = tuple(round(0.8 + 0.05 * i, 2) for i in range(17))
+
+
+#: the ``ReconConfig`` fields a user may set (``silu_reconstruct_<field>`` pass options) and
+#: the report's ``config`` lists
+OPTION_FIELDS = ("positions", "held_every", "rho", "gn_iters", "cg_iters", "min_gain", "seed")
 
 
 @dataclass(frozen=True)
@@ -548,11 +554,8 @@ def _targets(reference, units, feeds, cfg, scaled: set[int]) -> dict[int, _Data]
     data = {u.index: _Data() for u in units}
     names = sorted({u.target for u in units} | {u.output for u in units if u.index in scaled})
     for i, values in enumerate(st.tap_runs(reference, feeds, names)):
-        cache: dict[str, np.ndarray] = {}
         for u in units:
-            if u.target not in cache:
-                cache[u.target] = np.asarray(values[u.target], np.float32)[0]
-            y = cache[u.target]
+            y = np.asarray(values[u.target], np.float32)[0]
             ho, wo = int(y.shape[1]), int(y.shape[2])
             tr, he = _positions(cfg, u.index, i, len(feeds), ho * wo)
             d = data[u.index]
@@ -564,7 +567,6 @@ def _targets(reference, units, feeds, cfg, scaled: set[int]) -> dict[int, _Data]
                 z = np.asarray(values[u.output], np.float32)[0]
                 oy, ox = np.divmod(tr, wo)
                 d.zt.append(np.ascontiguousarray(z[:, oy, ox].T))
-        del cache
     return data
 
 
@@ -618,9 +620,8 @@ def reconstruct(reference: onnx.ModelProto, model: onnx.ModelProto, acts: list[s
     start = time.perf_counter()
     work = st.copy_model(model)
     units, skipped = find_units(work, acts)
-    info: dict[str, Any] = {"units": [], "skipped": skipped[:20], "config": {
-        k: getattr(cfg, k) for k in ("positions", "held_every", "rho", "gn_iters", "cg_iters", "min_gain",
-                                     "seed")}}
+    info: dict[str, Any] = {"units": [], "skipped": skipped[:20],
+                            "config": {k: getattr(cfg, k) for k in OPTION_FIELDS}}
     if not units or not feeds:
         info.update(levels=0, convs_changed=[], seconds=round(time.perf_counter() - start, 3))
         return work, info
@@ -639,13 +640,16 @@ def reconstruct(reference: onnx.ModelProto, model: onnx.ModelProto, acts: list[s
         group = by_level[lv]
         inputs = sorted({u.input for u in group})
         for i, values in enumerate(st.tap_runs(_cut(work, inputs), feeds, inputs)):
-            xs = {n: np.asarray(values[n], np.float32) for n in inputs}
+            xps: dict[tuple, np.ndarray] = {}     # one padded map per input and pads
             for u in group:
                 d = data[u.index]
                 tr, he, wo = d.where[i]
-                d.xt.append(patches(xs[u.input], u.geo, tr, wo))
-                d.xh.append(patches(xs[u.input], u.geo, he, wo))
-            del xs
+                key = (u.input, u.geo.pads)
+                if key not in xps:
+                    xps[key] = padded(values[u.input], u.geo)
+                d.xt.append(patches(xps[key], u.geo, tr, wo))
+                d.xh.append(patches(xps[key], u.geo, he, wo))
+            del xps
         nodes = {n.name: n for n in work.graph.node if n.name in {u.conv for u in group}}
         inits = {t.name: t for t in work.graph.initializer}
         for u in group:

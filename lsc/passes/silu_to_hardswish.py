@@ -106,7 +106,7 @@ from lsc.passes import fidelity as fd
 from lsc.passes.base import (GraphView, Pass, PassContext, PassResult, RewriteRule, RuleSetPass,
                              infer_shapes, output_fidelity, register)
 from lsc.passes.forwards import fingerprint
-from lsc.passes.silu_reconstruct import ReconConfig, reconstruct
+from lsc.passes.silu_reconstruct import OPTION_FIELDS, ReconConfig, reconstruct
 
 SWISH_OPS = {"Swish", "SiLU", "Silu"}
 TRANSPARENT = {"MaxPool", "Resize", "Add", "Identity"}
@@ -396,7 +396,7 @@ class SiluToHardSwish(Pass):
         MIN_COSINE_KEY: f"auto reconstructs below this smallest head-branch cosine (default {DEFAULT_MIN_COSINE})",
         MIN_F1_KEY: f"... or below this detection agreement F1 (default {DEFAULT_MIN_F1})",
         **{f"silu_reconstruct_{k}": f"reconstruction setting (default {getattr(ReconConfig(), k)})"
-           for k in ("positions", "held_every", "rho", "gn_iters", "cg_iters", "min_gain", "seed")}}
+           for k in OPTION_FIELDS}}
 
     def requires(self, model):
         if st.default_opset(model) < 14:
@@ -439,13 +439,13 @@ class SiluToHardSwish(Pass):
         stats["fidelity_uncompensated"] = fid_plain
         if not want:
             stats.update(compensation="off", compensated_convs=0)
-            return self._finish(model, plain, plain, created, split, outs, stats, ctx,
+            return self._finish(model, plain, created, split, outs, stats, ctx,
                                 rewritten.changes, recon)
         tried: dict[str, tuple[onnx.ModelProto, dict[str, Any], dict[str, Any]]] = {}
         for m, (comp, info) in fits.items():
             if not info["compensated_convs"]:
                 stats.update(info, compensation="not applicable")
-                return self._finish(model, plain, plain, created, split, outs, stats, ctx,
+                return self._finish(model, plain, created, split, outs, stats, ctx,
                                     rewritten.changes, recon)
             tried[m] = (comp, info, outs.fidelity(comp))
         best = min(tried, key=lambda k: st.mean_rel_l2(tried[k][2]["fit"]))
@@ -461,16 +461,17 @@ class SiluToHardSwish(Pass):
             stats["compensable_convs"] = stats["compensated_convs"]
             stats["compensable_activations"] = stats["compensated_activations"]
             stats["compensated_convs"] = stats["compensated_activations"] = 0
-        return self._finish(model, plain, comp if better else plain, created, split, outs, stats,
-                            ctx, rewritten.changes, recon, comp if better else None)
+        return self._finish(model, plain, created, split, outs, stats, ctx, rewritten.changes,
+                            recon, comp if better else None)
 
-    def _finish(self, model, plain, kept, created, split, outs, stats, ctx, changes, recon,
+    def _finish(self, model, plain, created, split, outs, stats, ctx, changes, recon,
                 comp=None) -> PassResult:
-        """Branch and task fidelity of the candidates; the reconstruction when asked or when
-        that fidelity is below the threshold (``auto``); the kept model."""
+        """Branch and task fidelity of the candidates (``comp``: the compensated model when
+        it was kept, else None); the reconstruction when asked or when that fidelity is below
+        the threshold (``auto``); the kept model."""
         stages = {"plain": plain} if comp is None else {"plain": plain, "compensated": comp}
         report = {k: outs.branch_report(m) for k, m in stages.items()}
-        current = "compensated" if kept is comp and comp is not None else "plain"
+        kept, current = (plain, "plain") if comp is None else (comp, "compensated")
         low, why = below_threshold(report[current], ctx.options)
         yolo = report[current]["layout"] is not None
         run_it = recon == "on" or (recon == "auto" and low and yolo and ctx.fidelity_source is not None)
@@ -580,7 +581,7 @@ def recon_config(options: dict) -> ReconConfig:
     ``ReconConfig``)."""
     base = ReconConfig()
     kw = {}
-    for name in ("positions", "held_every", "rho", "gn_iters", "cg_iters", "min_gain", "seed"):
+    for name in OPTION_FIELDS:
         key = f"silu_reconstruct_{name}"
         if key in options:
             kind = type(getattr(base, name))
@@ -588,7 +589,7 @@ def recon_config(options: dict) -> ReconConfig:
                 kw[name] = kind(options[key])
             except (TypeError, ValueError):
                 raise LscInputError(f"{key} {options[key]!r}: expected a {kind.__name__}")
-    return ReconConfig(**{**{k: getattr(base, k) for k in base.__dataclass_fields__}, **kw})
+    return ReconConfig(**kw)
 
 
 def _option(options: dict, key: str, default: float) -> float:

@@ -12,7 +12,7 @@ import onnx
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
-from lsc.ir.conv_patches import onnx_layout, patches, weight_layout
+from lsc.ir.conv_patches import onnx_layout, padded, patches, weight_layout
 from lsc.ir.ort import make_session
 from lsc.passes import fidelity as fd
 from lsc.passes import silu_reconstruct as sr
@@ -254,7 +254,7 @@ def test_units_and_patches_match_the_convolution(chain):
     a0, c1 = sess.run(["a0", "c1"], feed)
     u = units[1]
     flat = np.array([0, 5, 100, 24 * 24 - 1])
-    p = patches(a0, u.geo, flat, 24)
+    p = patches(padded(a0, u.geo), u.geo, flat, 24)
     w = numpy_helper.to_array(next(t for t in plain.graph.initializer if t.name == u.weight))
     b = numpy_helper.to_array(next(t for t in plain.graph.initializer if t.name == u.bias))
     z = np.matmul(p, weight_layout(w, u.geo).transpose(0, 2, 1))[0] + b
