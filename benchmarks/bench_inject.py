@@ -39,6 +39,7 @@ sys.path.insert(0, str(ROOT))
 from lsc.inject.campaign import Config, open_target, sha256_of  # noqa: E402
 from lsc.inject.engine import Engine  # noqa: E402
 from lsc.inject.faults import build_strata, campaign_key, plan  # noqa: E402
+from lsc.ir.bits import same_bit_maps  # noqa: E402
 
 WORK = ROOT / "benchmarks" / "_work"
 MODEL = ROOT / "examples" / "models" / "yolov8n_seg_lunar_trained_320.onnx"
@@ -94,14 +95,6 @@ def _campaign(eng: Engine, faults, naive: bool) -> tuple[list, float, float]:
     return results, time.perf_counter() - w, time.process_time() - c
 
 
-def _same(a: dict, b: dict) -> bool:
-    import numpy as np
-
-    bits = lambda x: np.ascontiguousarray(x).reshape(-1).view(np.uint8)  # noqa: E731
-    return a.keys() == b.keys() and all(a[k].dtype == b[k].dtype and a[k].shape == b[k].shape
-                                        and np.array_equal(bits(a[k]), bits(b[k])) for k in a)
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("-n", type=int, default=40, help="faults per storage class")
@@ -114,7 +107,6 @@ def main() -> None:
     strata, members = build_strata(u, config.strata, tuple(target.storages), config.sizes())
     faults = plan(u, strata, members, campaign_key(sha256_of(out), 1, 0, config.strata, config.fault_model,
                                                    tuple(target.storages)), 1)
-    faults = [f for f in faults if f.storage in target.storages]        # the machine's storages
     timer = Timer()
     target.run_traced = timer.wrap("dataflow execution (run_traced)", target.run_traced)
     target.execute = timer.wrap("snapshot-path execution (execute)", target.execute)
@@ -139,7 +131,7 @@ def main() -> None:
         res, outs = runs[name][3], runs[name][2]
         same = sum(a.outcome == b.outcome for a, b in zip(res, slow))
         sdc = [f.id for f, b in zip(faults, slow) if b.outcome.value.endswith("sdc")]
-        same_out = sum(_same(outs[i], runs["naive"][2][i]) for i in sdc)
+        same_out = sum(same_bit_maps(outs[i], runs["naive"][2][i]) for i in sdc)
         print(f"{name}: same outcome as naive for {same}/{n} faults; SDC outputs bit-identical "
               f"for {same_out}/{len(sdc)}")
     steps = lambda rs: sum(r.steps for r in rs) / len(rs)  # noqa: E731

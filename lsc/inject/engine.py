@@ -23,15 +23,14 @@ from __future__ import annotations
 import bisect
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Callable, Mapping
-
-import numpy as np
+from typing import Callable
 
 from lsc.backends.base import Detected, FaultTarget
 from lsc.errors import LscInputError
 from lsc.inject.faults import Fault, Universe
 from lsc.inject.host import HOST_STORAGES, HostRunner
 from lsc.inject.outcome import Judge, Outcome, Thresholds
+from lsc.ir.bits import same_bit_maps
 
 DEFAULT_SNAPSHOTS = 24
 
@@ -57,13 +56,6 @@ class Golden:
     boundaries: list[int]
     cycles: int | None
     trace: object | None = None          # the dataflow record (``FaultTarget.trace``)
-
-
-def _same(a: Mapping[str, np.ndarray], b: Mapping[str, np.ndarray]) -> bool:
-    return a.keys() == b.keys() and all(
-        a[k].dtype == b[k].dtype and a[k].shape == b[k].shape
-        and np.array_equal(np.ascontiguousarray(a[k]).view(np.uint8), np.ascontiguousarray(b[k]).view(np.uint8))
-        for k in a)
 
 
 def boundaries(target: FaultTarget, k: int) -> list[int]:
@@ -168,7 +160,7 @@ class Engine:
             return Result(fault.id, Outcome.DUE, longer, run.steps, run.converged)
         if run.converged is not None:
             return Result(fault.id, Outcome.MASKED, "state re-joined the golden run", run.steps, run.converged)
-        if _same(run.outputs, g.outputs):
+        if same_bit_maps(run.outputs, g.outputs):
             return Result(fault.id, Outcome.MASKED, "outputs identical", run.steps, None)
         outcome, why = self.judge.sdc(g.detections, run.outputs)
         return Result(fault.id, outcome, why, run.steps, None)

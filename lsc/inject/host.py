@@ -41,6 +41,7 @@ import numpy as np
 from lsc.backends.base import Detected, FaultTarget, LiveRange
 from lsc.errors import LscInputError, LscInternalError
 from lsc.inject.outcome import Judge, Outcome, Thresholds
+from lsc.ir.bits import same_bit_maps, same_bits
 from lsc.tasks.yoloseg.postprocess import YoloSegPostprocessor
 
 
@@ -382,9 +383,8 @@ class HostRunner:
 
     def _judge_outputs(self, g: _Golden, outputs: dict) -> tuple[Outcome, str]:
         """As DPU upsets are judged: identical raw outputs → masked, else the detections."""
-        from lsc.inject.engine import _same
 
-        if _same(outputs, g.outputs):
+        if same_bit_maps(outputs, g.outputs):
             return Outcome.MASKED, "outputs identical"
         if self._post is None:
             return Outcome.CRITICAL, "outputs differ (no detection head to judge)"
@@ -410,6 +410,5 @@ class HostRunner:
 
 
 def _same_detections(a, b) -> bool:
-    return all(x.shape == y.shape and np.array_equal(np.ascontiguousarray(x).view(np.uint8),
-                                                      np.ascontiguousarray(y).view(np.uint8))
-               for x, y in ((a.boxes, b.boxes), (a.scores, b.scores), (a.classes, b.classes), (a.masks, b.masks)))
+    return all(same_bits(x, y) for x, y in ((a.boxes, b.boxes), (a.scores, b.scores),
+                                            (a.classes, b.classes), (a.masks, b.masks)))

@@ -38,6 +38,7 @@ import numpy as np
 from lsc.backends.dpu import isa
 from lsc.backends.dpu.simulator import BitFlip, Simulator, Storage, bind
 from lsc.errors import LscInputError
+from lsc.ir.bits import same_bits
 
 _INSTR_BYTES = isa.INSTR_BYTES
 
@@ -366,7 +367,7 @@ class Dataflow:
                 self._exec(u, env, mine)
                 steps += u.end - u.first if u.kind == "dpu" else 0
                 hdirty.difference_update(u.host_out)
-                hdirty.update(n for n in u.host_out if not _same_value(env[n], trace.host[n]))
+                hdirty.update(n for n in u.host_out if not same_bits(env[n], trace.host[n]))
                 nd += self._written(trace.writes[i], self.wviews[i], u)
             elif nd and len(u.w_atoms):
                 nd -= int(np.count_nonzero(dirty[u.w_atoms]))
@@ -453,8 +454,3 @@ def _cuts(sim: Simulator, start: int, end: int) -> list[tuple[int, int]]:
     m = sorted(marks)
     return [(a, b) for a, b in zip(m, m[1:]) if a < b]
 
-
-def _same_value(a, b) -> bool:
-    a, b = np.asarray(a), np.asarray(b)
-    return a.dtype == b.dtype and a.shape == b.shape and np.array_equal(
-        np.ascontiguousarray(a).reshape(-1).view(np.uint8), np.ascontiguousarray(b).reshape(-1).view(np.uint8))

@@ -42,6 +42,7 @@ from lsc.backends.dpu import container, hazards, isa
 from lsc.backends.dpu.simulator import (ARENA_STORAGES, BANK_STORAGES, BitFlip, DpuTrap, MachineState,
                                         Simulator, Storage)
 from lsc.errors import LscInputError
+from lsc.ir.bits import same_bit_maps
 
 
 def _union(spans: list[tuple[int, int]]) -> list[tuple[int, int]]:
@@ -60,18 +61,6 @@ def _equal(a: np.ndarray, b: np.ndarray) -> bool:
     if a.size % 8 == 0 and a.flags.c_contiguous and b.flags.c_contiguous:
         return np.array_equal(a.view(np.uint64), b.view(np.uint64))
     return np.array_equal(a, b)
-
-
-def _bits(x) -> np.ndarray:
-    return np.ascontiguousarray(x).reshape(-1).view(np.uint8)
-
-
-def _host_equal(a, b) -> bool:
-    """Host values equal bit for bit (NaN payloads included)."""
-    da, db = dict(a), dict(b)
-    return da.keys() == db.keys() and all(
-        np.asarray(da[k]).dtype == np.asarray(db[k]).dtype and np.shape(da[k]) == np.shape(db[k])
-        and np.array_equal(_bits(da[k]), _bits(db[k])) for k in da)
 
 
 class DpuFaultTarget(FaultTarget):
@@ -297,7 +286,7 @@ class DpuFaultTarget(FaultTarget):
             if pending:
                 return False
             return (all(_equal(self._buffer(s)[a:b], gold[s][a:b]) for s, a, b in spans)
-                    and _host_equal(env.items(), golden.host))
+                    and same_bit_maps(dict(env.items()), dict(golden.host)))
         return check
 
     def _live_spans(self, step: int) -> list[tuple[Storage, int, int]]:
@@ -383,4 +372,4 @@ class DpuFaultTarget(FaultTarget):
         a, b = self._state(a), self._state(b)
         return (a.step == b.step and a.subgraph == b.subgraph and _equal(a.arena, b.arena)
                 and _equal(a.fmap, b.fmap) and _equal(a.wgt, b.wgt) and _equal(a.bias, b.bias)
-                and _host_equal(a.host, b.host))
+                and same_bit_maps(dict(a.host), dict(b.host)))

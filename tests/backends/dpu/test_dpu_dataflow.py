@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from lsc.backends.dpu.backend import load_xmodel
-from lsc.backends.dpu.dataflow import _same_value
 from lsc.backends.dpu.simulator import BitFlip, DpuTrap, Simulator, Storage
+from lsc.ir.bits import same_bit_maps
 from tests.analysis.conftest import compile_tiny
 
 
@@ -25,10 +25,6 @@ def _feeds(sim, seed=0):
     return {v["name"]: np.random.default_rng(seed).normal(0, 1, v["shape"]).astype(np.float32)}
 
 
-def _same(a, b):
-    return a.keys() == b.keys() and all(_same_value(a[k], b[k]) for k in a)
-
-
 def test_units_partition_the_program_and_record_the_golden_run(sim):
     flow = sim.dataflow()
     steps = [s for u in flow.units for s in range(u.first, u.end)]
@@ -36,7 +32,7 @@ def test_units_partition_the_program_and_record_the_golden_run(sim):
     assert steps == list(range(end + 1))
     assert [u.kind for u in flow.units][0] == "enter" and "leave" in [u.kind for u in flow.units]
     feeds = _feeds(sim)
-    assert _same(flow.record(feeds).outputs, sim.execute(feeds).outputs)
+    assert same_bit_maps(flow.record(feeds).outputs, sim.execute(feeds).outputs)
 
 
 def test_faulty_runs_equal_full_runs(sim):
@@ -52,11 +48,11 @@ def test_faulty_runs_equal_full_runs(sim):
             full = sim.execute(feeds, faults=[f]).outputs         # leaves a PARAM flip in the machine
             r = flow.run(trace, (f,))
             if r.converged is not None:
-                assert _same(full, golden), f
+                assert same_bit_maps(full, golden), f
                 kinds.add("converged")
             else:
-                assert _same(r.outputs, full), f
-                kinds.add("same" if _same(full, golden) else "differs")
+                assert same_bit_maps(r.outputs, full), f
+                kinds.add("same" if same_bit_maps(full, golden) else "differs")
     assert {"converged", "differs"} <= kinds
 
 
@@ -86,7 +82,7 @@ def test_instruction_flips_trap_or_run_as_in_a_full_run(sim):
                 assert fast == full, f
                 seen.add("trap")
             elif fast.converged is None:
-                assert _same(fast.outputs, full), f
+                assert same_bit_maps(fast.outputs, full), f
                 seen.add("run")
     assert {"snapshot path", "trap", "run"} <= seen
 
