@@ -13,6 +13,7 @@ from typing import Iterable
 from lsc.errors import LscInputError
 from lsc.inject.engine import Result
 from lsc.inject.faults import Fault, Stratum
+from lsc.inject.host import HOST_STORAGES
 
 SCHEMA_VERSION = 1
 
@@ -78,6 +79,14 @@ def write(con: sqlite3.Connection, faults: dict[int, Fault], results: Iterable[R
     con.executemany("INSERT INTO faults VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)", rows)
     con.commit()
     return len(rows)
+
+
+def host_layers(con: sqlite3.Connection) -> frozenset[str]:
+    """The ``layer`` names of the campaign's host-storage faults (host buffers and stages:
+    no DPU layer)."""
+    return frozenset(r for (r,) in con.execute(
+        f"SELECT DISTINCT layer FROM faults WHERE storage IN ({','.join('?' * len(HOST_STORAGES))})",
+        HOST_STORAGES))
 
 
 def rows(con: sqlite3.Connection, table: str) -> list[tuple]:

@@ -154,7 +154,6 @@ def measured_ranking(db_path: Path, sha256: str | None = None) -> tuple[str, ...
     of the per-frame critical-SDC rate)."""
     from lsc.inject import db as campaign_db
     from lsc.inject.faults import SHARED
-    from lsc.inject.host import HOST_STORAGES
     from lsc.inject.outcome import Outcome
 
     con = campaign_db.connect(Path(db_path))
@@ -162,9 +161,7 @@ def measured_ranking(db_path: Path, sha256: str | None = None) -> tuple[str, ...
         meta = campaign_db.meta(con)
         live = {row[0]: row[5] for row in campaign_db.rows(con, "strata")}
         faults = con.execute("SELECT stratum, layer, outcome FROM faults").fetchall()
-        host = {r for (r,) in con.execute(                              # host buffers are no DPU layers
-            f"SELECT DISTINCT layer FROM faults WHERE storage IN ({','.join('?' * len(HOST_STORAGES))})",
-            HOST_STORAGES)}
+        host = campaign_db.host_layers(con)                             # host buffers are no DPU layers
     finally:
         con.close()
     if (meta.get("config") or {}).get("mitigations"):

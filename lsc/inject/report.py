@@ -85,9 +85,7 @@ def _load(db_path: Path) -> _Tables:
                               (Outcome.CRITICAL.value,))),
             con.execute("SELECT COUNT(*) FROM faults").fetchone()[0],
             tuple(con.execute("SELECT outcome, reason, COUNT(*) FROM faults GROUP BY 1, 2 ORDER BY 1, 3 DESC")),
-            frozenset(r for (r,) in con.execute(
-                f"SELECT DISTINCT layer FROM faults WHERE storage IN ({','.join('?' * len(HOST_STORAGES))})",
-                HOST_STORAGES)))
+            campaign_db.host_layers(con))
     finally:
         con.close()
 
