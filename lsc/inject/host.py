@@ -173,7 +173,7 @@ class _Golden:
     """One frame's fault-free host side: the DPU states at its first step and its last END,
     the host values after each stage, the post-processor's state before the post stages."""
 
-    def __init__(self, target: FaultTarget, feeds: dict, post, post_state: dict | None):
+    def __init__(self, target: FaultTarget, feeds: dict, post=None, post_state: dict | None = None):
         first, end = target.accelerator_span()
         run = target.execute(feeds, snapshot_at=sorted({first, end}))
         self.feeds, self.start, self.end = feeds, run.snapshots[first], run.snapshots[end]
@@ -182,11 +182,16 @@ class _Golden:
         self.values.update(self.outputs)
         self.post_state, self.detections = None, None
         if post is not None:
-            _restore(post, post_state)
-            o0, o1 = self.outputs.values()
-            post(o0, o1)
-            self.post_state = _snapshot(post)
-            self.detections = post(o0, o1).copy()
+            self.attach_post(post, post_state)
+
+    def attach_post(self, post, post_state: dict | None) -> None:
+        """Run the post-processor (from ``post_state``) on this frame's outputs: its state
+        before the post stages and the golden detections."""
+        _restore(post, post_state)
+        o0, o1 = self.outputs.values()
+        post(o0, o1)
+        self.post_state = _snapshot(post)
+        self.detections = post(o0, o1).copy()
 
 
 def _snapshot(post) -> dict[str, np.ndarray]:
@@ -215,12 +220,11 @@ def _post_of(outputs: dict, target: FaultTarget, th: Thresholds):
 def first_frame_plan(target: FaultTarget, feeds: dict, th: Thresholds | None = None):
     """(plan, golden run of ``feeds``, post-processor or None, its state before any frame):
     the plan's sizes are those of the arrays the golden run allocates."""
-    first, end = target.accelerator_span()
-    run = target.execute(feeds, snapshot_at=sorted({first, end}))
-    outputs = target.host_tail(run.snapshots[end], lambda j, env: None)
-    post = _post_of(outputs, target, th or Thresholds())
+    g = _Golden(target, feeds)
+    post = _post_of(g.outputs, target, th or Thresholds())
     zero = _snapshot(post) if post is not None else None
-    g = _Golden(target, feeds, post, zero)
+    if post is not None:
+        g.attach_post(post, zero)
     return plan(target, g.values, post), g, post, zero
 
 
