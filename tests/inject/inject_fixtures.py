@@ -32,9 +32,15 @@ def three_conv_model(seed: int = 0) -> onnx.ModelProto:
     return model
 
 
-def compile_small(tmp: Path, seed: int = 0) -> Path:
-    src = tmp / f"three_conv_{seed}.onnx"
-    onnx.save(three_conv_model(seed), str(src))
-    out = tmp / f"three_conv_{seed}.lsc"
+def compile_model_to(tmp: Path, stem: str, model) -> Path:
+    """``model`` saved as TMP/<stem>.onnx and compiled (built-in scenes, K=2 of 4) into
+    TMP/<stem>.lsc, which is returned."""
+    src = tmp / f"{stem}.onnx"
+    onnx.save(model, str(src))
+    out = tmp / f"{stem}.lsc"
     compile_model(CompileOptions(model=src, out_dir=out, calib_pool=4, calib_size=2), log=lambda m: None)
     return out
+
+
+def compile_small(tmp: Path, seed: int = 0) -> Path:
+    return compile_model_to(tmp, f"three_conv_{seed}", three_conv_model(seed))

@@ -15,14 +15,13 @@ import pytest
 from onnx import TensorProto, helper, numpy_helper
 
 from lsc.backends.base import Flip
-from lsc.compiler.config import CompileOptions
-from lsc.compiler.driver import compile_model
 from lsc.inject import db as campaign_db
 from lsc.inject import mitigations as M
 from lsc.inject.campaign import Config, Mitigated, calibration_frames, open_target, prepare, run, sha256_of
 from lsc.inject.engine import Engine
 from lsc.inject.faults import build_strata, campaign_key, plan
 from tests.analysis.conftest import write_record
+from inject_fixtures import compile_model_to
 
 N = 5                          # faults per storage class
 
@@ -52,11 +51,7 @@ def branched_model(seed: int = 0) -> onnx.ModelProto:
 
 @pytest.fixture(scope="module")
 def out_dir(tmp_path_factory) -> Path:
-    tmp = tmp_path_factory.mktemp("fast_path")
-    onnx.save(branched_model(), str(tmp / "branched.onnx"))
-    out = tmp / "branched.lsc"
-    compile_model(CompileOptions(model=tmp / "branched.onnx", out_dir=out, calib_pool=4, calib_size=2),
-                  log=lambda m: None)
+    out = compile_model_to(tmp_path_factory.mktemp("fast_path"), "branched", branched_model())
     write_record(out)
     return out
 

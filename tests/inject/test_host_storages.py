@@ -17,8 +17,6 @@ import pytest
 from onnx import TensorProto, helper, numpy_helper
 
 from lsc.analysis import footprint
-from lsc.compiler.config import CompileOptions
-from lsc.compiler.driver import compile_model
 from lsc.inject.campaign import Config, open_target, prepare, run
 from lsc.inject.engine import load_engine
 from lsc.inject.faults import Fault
@@ -26,6 +24,7 @@ from lsc.inject.host import HOST_STORAGES, STAGE_RECORD
 from lsc.inject.outcome import Outcome
 from lsc.inject.report import format_text, measured_severity, summarize
 from test_inject_campaign import _rows
+from inject_fixtures import compile_model_to
 
 NC, NM = 2, 4
 HOST = ("HOST_IN", "HOST_OUT", "POST")
@@ -75,11 +74,7 @@ def _record(out: Path) -> None:
 
 @pytest.fixture(scope="module")
 def out_dir(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("inj_host")
-    onnx.save(tiny_seg_model(), str(tmp / "seg.onnx"))
-    out = tmp / "seg.lsc"
-    compile_model(CompileOptions(model=tmp / "seg.onnx", out_dir=out, calib_pool=4, calib_size=2),
-                  log=lambda m: None)
+    out = compile_model_to(tmp_path_factory.mktemp("inj_host"), "seg", tiny_seg_model())
     _record(out)
     return out
 
